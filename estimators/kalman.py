@@ -103,6 +103,10 @@ class GridProcess:
         self.m_pmu = {id(c): c.m_bus[0][self.cols].T.copy() for c in self.ctx}
         self.nx = model.n_states
         self.n = self.nx + len(self.cols)
+        # the states the measurements depend on (through E'' and the lag): H's non-zero columns
+        emf_states = np.concatenate([np.arange(self.nx)[model.sl[k]]
+                                     for k in ("delta", "psifd", "psi1d", "psi1q", "psi2q")])
+        self.h_cols = np.concatenate([np.sort(emf_states), np.arange(self.nx, self.n)])
         self.dt, self.substeps, self.tf = dt, int(substeps), pmu_tf
 
     def ctx_after(self, t):
@@ -160,20 +164,35 @@ class GridProcess:
 
     def propagate_linearized(self, y, t0, t1):
         """(y(t1), F): the propagated state and the product of the sub-steps' RK4 linearisations
-        Phi(A_i h_i), each A_i taken at the state and topology where that sub-step starts."""
+        Phi(A_i h_i); A_i is taken where a sub-step starts when an event splits the frame, else
+        once at the frame's start."""
         y = np.array(y, dtype=float)
+        subs = self._substeps(t0, t1)
+        if len({id(c) for c, _ in subs}) == 1 and np.ptp([h for _, h in subs]) < EPS_T:
+            # no event inside the frame: one Jacobian, at the frame's start, for its equal sub-steps
+            # (F = Phi(A h)^k; the sub-steps' own Jacobians differ by O(h), and cost 1 ms each at n = 149)
+            ctx, h = subs[0]
+            F = np.linalg.matrix_power(self._phi(self.jacobian_rhs(y, ctx), h), len(subs))
+            for ctx, h in subs:
+                y = self._rk4(y[None], ctx, h)[0]
+            return y, F
         F = np.eye(len(y))
-        for ctx, h in self._substeps(t0, t1):
+        for ctx, h in subs:
             F = self._phi(self.jacobian_rhs(y, ctx), h) @ F
             y = self._rk4(y[None], ctx, h)[0]
         return y, F
 
     @staticmethod
     def _phi(A, h):
-        """The RK4 stability polynomial I + Ah + (Ah)^2/2 + (Ah)^3/6 + (Ah)^4/24, in Horner form."""
+        """The RK4 stability polynomial I + Ah + (Ah)^2/2 + (Ah)^3/6 + (Ah)^4/24, in two products:
+        I + Ah + (Ah)^2 (I/2 + Ah/6 + (Ah)^2/24)."""
         Ah = A * h
-        I = np.eye(len(A))
-        return I + Ah @ (I + Ah @ (I + Ah @ (I + Ah / 4) / 3) / 2)
+        A2 = Ah @ Ah
+        inner = A2 / 24.0 + Ah / 6.0
+        inner[np.diag_indices_from(inner)] += 0.5
+        out = A2 @ inner + Ah
+        out[np.diag_indices_from(out)] += 1.0
+        return out
 
     def measure(self, y, t):
         """PMU channels (B, 3k): V p.u., theta deg, f p.u. at the PMU buses, state y at time t."""
@@ -188,23 +207,36 @@ class GridProcess:
         return out
 
     def jacobian_rhs(self, y, ctx, eps=None):
-        """A = d rhs / dy (n, n) by central differences, one batched call."""
+        """A = d rhs / dy (n, n) by forward differences, one batched call of n + 1 states.
+
+        (Forward, not central: half the model calls, and a truncation error ~eps |f''| that is
+        1e-6 of the slopes, far below what the filter's Q allows for; tests compare both.)"""
         n = len(y)
         eps = 1e-6 * (1.0 + np.abs(y)) if eps is None else eps
-        pert = np.concatenate([y + np.diag(eps), y - np.diag(eps), y[None]])
+        pert = np.concatenate([y + np.diag(eps), y[None]])
         f = self.rhs(pert, ctx)
-        d = f[:n] - f[n:2 * n]
+        f0 = f[-1]
+        d = f[:n] - f0
         # the lag rows are (theta - z)/Tf with theta - z wrapped to +-pi: difference them as angles,
         # or a perturbation across the wrap (a faulted bus's angle is arbitrary) gives 2 pi / eps
         d[:, self.nx:] = _wrap_rad(d[:, self.nx:] * self.tf) / self.tf
-        A = (d / (2 * eps[:, None])).T
-        # a non-windup state held at its limit (its derivative gated to 0) does not move: its row is 0,
-        # not the jump of the gate across the limit divided by eps
+        A = (d / eps[:, None]).T
         for block, lo, hi in (("vr", self.m.VRMIN, self.m.VRMAX), ("p1", self.m.VMIN, self.m.VMAX)):
-            sl = self.m.sl[block]
-            idx = np.arange(n)[sl]
-            at = ((y[sl] >= hi - eps[sl]) | (y[sl] <= lo + eps[sl])) & (f[-1, sl] == 0.0)
-            A[idx[at], :] = 0.0
+            idx = np.arange(n)[self.m.sl[block]]
+            near_lo, near_hi = y[idx] <= lo + eps[idx], y[idx] >= hi - eps[idx]
+            # a non-windup state at (or within eps of) a limit with its derivative pointing out is held
+            # there: its row is 0, not the jump of the gate across the limit divided by eps
+            held = (near_lo & (f0[idx] <= 0.0)) | (near_hi & (f0[idx] >= 0.0))
+            # one that is leaving the limit is differenced into the interior (backwards at an upper
+            # limit): a step across the limit switches the gate and gives a slope of d / eps
+            inward = near_hi & ~held
+            for j in idx[inward]:
+                yj = y.copy()
+                yj[j] -= eps[j]
+                dj = f0 - self.rhs(yj[None], ctx)[0]
+                dj[self.nx:] = _wrap_rad(dj[self.nx:] * self.tf) / self.tf
+                A[:, j] = dj / eps[j]
+            A[idx[held], :] = 0.0
         return A
 
     def transition(self, y, t0, t1):
@@ -212,15 +244,21 @@ class GridProcess:
         return self.propagate_linearized(y, t0, t1)[1]
 
     def jacobian_measure(self, y, t):
-        n = len(y)
-        eps = 1e-6 * (1.0 + np.abs(y))
-        pert = np.concatenate([y + np.diag(eps), y - np.diag(eps)])
+        """H = d measure / dy (3k, n) by forward differences in the states the PMUs see: the
+        subtransient EMF's (delta and the four fluxes) and the PMU lag states; the other columns
+        (speeds, exciters, governors) are exactly zero, since V and theta depend on the EMFs only."""
+        cols = self.h_cols
+        eps = 1e-6 * (1.0 + np.abs(y[cols]))
+        pert = np.repeat(y[None], len(cols) + 1, axis=0)
+        pert[np.arange(len(cols)), cols] += eps
         h = self.measure(pert, t)
-        d = h[:n] - h[n:]
+        d = h[:-1] - h[-1]
         d[:, 1::3] = _wrap_deg(d[:, 1::3])
         k = self.m.omega_b * self.tf  # f - 1 = (theta - z)/(omega_b Tf), also an angle in disguise
         d[:, 2::3] = _wrap_rad(d[:, 2::3] * k) / k
-        return (d / (2 * eps[:, None])).T
+        H = np.zeros((h.shape[1], len(y)))
+        H[:, cols] = (d / eps[:, None]).T
+        return H
 
     def kinds(self):
         return [self.m.state_kinds[i] for i in range(self.nx)] + ["lag"] * len(self.cols)
@@ -473,9 +511,11 @@ class EKF(_KalmanBase):
         res = z - h_all
         res[1::3] = _wrap_deg(res[1::3])
         Hk = H_all[keep]
-        S_all = Hk @ P @ Hk.T + np.diag(r2[keep])
+        PHT = P @ Hk.T
+        S_all = Hk @ PHT + np.diag(r2[keep])
         consistency = nis(res[keep], S_all)  # over every usable channel, gated or not: divergence watch
-        keep = keep[res[keep] ** 2 <= GATE**2 * np.diag(S_all)]
+        inside = res[keep] ** 2 <= GATE**2 * np.diag(S_all)
+        keep = keep[inside]
         if keep.size == 0:
             return y, P, consistency
         H, hx = H_all[keep], h_all[keep]
@@ -487,7 +527,7 @@ class EKF(_KalmanBase):
             r[theta_rows] = _wrap_deg(r[theta_rows])
             return r
 
-        ekf_update(kf, z[keep], H, hx, np.diag(r2[keep]), residual=residual)
+        ekf_update(kf, z[keep], H, hx, np.diag(r2[keep]), residual=residual, PHT=PHT[:, inside])
         return kf.x.copy(), kf.P.copy(), consistency
 
 

@@ -9,7 +9,8 @@
   each; predict, the weights and the update's equations are filterpy's (the update is
   re-stated line for line only to measure all sigma points in one call).
 - :func:`ekf_predict` / :func:`ekf_update` drive filterpy's ``ExtendedKalmanFilter`` with a
-  nonlinear state propagation and a supplied transition Jacobian.
+  nonlinear state propagation and a supplied transition Jacobian; the update restates filterpy's
+  with the same equations in fewer matrix products (see its docstring).
 - :func:`nis`: the normalised innovation squared of the last update.
 """
 
@@ -70,6 +71,19 @@ class BatchUKF(UnscentedKalmanFilter):
         self._res_batch = residual_z_batch
         super().__init__(dim_x, dim_z, dt, hx=self._hx_row, fx=lambda x, dt: x, points=points,
                          residual_z=lambda a, b: residual_z_batch(np.asarray(a), np.asarray(b)))
+
+    def predict(self, dt=None, UT=None, fx=None, **fx_args):
+        """filterpy's predict, with the state's unscented transform vectorised by default."""
+        return super().predict(dt, self._ut_state if UT is None else UT, fx, **fx_args)
+
+    @staticmethod
+    def _ut_state(sigmas, Wm, Wc, noise_cov=None, mean_fn=None, residual_fn=None):
+        """filterpy's ``unscented_transform`` for states (plain differences): the same sums, without
+        its (2n+1) x (2n+1) diagonal weight matrix product (0.9 ms of a 9 ms step at n = 149)."""
+        x = Wm @ sigmas
+        y = sigmas - x[None, :]
+        P = (y * Wc[:, None]).T @ y
+        return x, (P if noise_cov is None else P + noise_cov)
 
     def compute_process_sigmas(self, dt, fx=None, **fx_args):
         sigmas = self.points_fn.sigma_points(self.x, self.P)
@@ -150,9 +164,29 @@ def ekf_predict(ekf: ExtendedKalmanFilter, x_next: np.ndarray, F: np.ndarray, Q:
     ekf.predict()
 
 
-def ekf_update(ekf: ExtendedKalmanFilter, z, H: np.ndarray, hx: np.ndarray, R: np.ndarray, residual=np.subtract):
-    """filterpy's EKF update with the measurement Jacobian H and prediction hx at the prior."""
-    ekf.update(z, HJacobian=lambda x: H, Hx=lambda x: hx, R=R, residual=residual)
+def ekf_update(ekf: ExtendedKalmanFilter, z, H: np.ndarray, hx: np.ndarray, R: np.ndarray, residual=np.subtract,
+               PHT: np.ndarray | None = None):
+    """The update of filterpy's ``ExtendedKalmanFilter.update`` with the measurement Jacobian H
+    (m, n) and prediction hx (m,) at the prior, restated for the sizes of a full-system EKF
+    (n = 149 states, m = 117 channels with 39 PMUs), where its matrix products are the cost:
+
+    - ``PHT`` = P H' (n, m) may be passed in (the caller's innovation gate already formed it);
+    - the gain is a linear solve with S = H P H' + R, not S's explicit inverse;
+    - the covariance is P - K (P H')', symmetrised: for the optimal gain K = P H' S^-1 this equals
+      filterpy's Joseph form (I - K H) P (I - K H)' + K R K' in exact arithmetic, with one n x m x n
+      product instead of four (the caller repairs the rounding with :func:`repair_covariance`).
+
+    Sets ``x``, ``P``, ``K``, ``S``, ``y``, ``z``, ``x_post``, ``P_post`` as filterpy does."""
+    PHT = ekf.P @ H.T if PHT is None else PHT
+    ekf.S = H @ PHT + R
+    ekf.K = np.linalg.solve(ekf.S, PHT.T).T  # S is symmetric: (S^-1 (P H')')' = P H' S^-1
+    ekf.y = residual(z, hx)
+    ekf.x = ekf.x + ekf.K @ ekf.y
+    P = ekf.P - ekf.K @ PHT.T
+    ekf.P = 0.5 * (P + P.T)
+    ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
+    ekf.z = np.array(z, copy=True)
+    ekf.x_post, ekf.P_post = ekf.x.copy(), ekf.P.copy()
 
 
 def nis(y: np.ndarray, S: np.ndarray) -> float:

@@ -104,6 +104,38 @@ def _net_class():
     return ShallowRecurrentDecoder
 
 
+class _StreamingKernel:
+    """The trained network's forward pass for one window, as direct calls of torch's LSTM and
+    linear operators on its detached weights: the same operations and numbers as the module (to
+    float32 rounding), without the dispatch of its eight nn.Modules, which is a quarter of a
+    0.3 ms streaming step on one CPU core (bench/perf/shred.py). Eval mode: dropout is the identity."""
+
+    def __init__(self, net):
+        torch = _torch()
+        self.recurrent = net.recurrent
+        if self.recurrent:
+            lstm = net.lstm
+            self.weights = [w.detach() for layer in lstm.all_weights for w in layer]
+            self.layers = lstm.num_layers
+            self.h0 = torch.zeros(lstm.num_layers, 1, lstm.hidden_size)
+        linear = [m for m in net.decoder if isinstance(m, torch.nn.Linear)]
+        self.wb = [(m.weight.detach().t().contiguous(), m.bias.detach()) for m in linear]
+
+    def __call__(self, x):  # x: (1, lags, n_in) float32 -> (1, rank)
+        torch = _torch()
+        if self.recurrent:
+            # torch.lstm is the operator nn.LSTM.forward calls (biases, layers, dropout 0,
+            # not training, unidirectional, batch first)
+            _, h, _ = torch.lstm(x, (self.h0, self.h0), self.weights, True, self.layers, 0.0, False, False, True)
+            y = h[-1]
+        else:
+            y = x[:, -1]
+        for w, b in self.wb[:-1]:
+            y = torch.relu(torch.addmm(b, y, w))
+        w, b = self.wb[-1]
+        return torch.addmm(b, y, w)
+
+
 class SHRED(Estimator):
     """SHallow REcurrent Decoder: LSTM over the last ``lags`` frames + shallow decoder to SVD coefficients.
 
@@ -256,7 +288,19 @@ class SHRED(Estimator):
 
     def init_state(self, scenario=None):
         self.check_fitted()
-        return {"window": None, "last": self.z_mean_.copy()}
+        return {"window": None, "last": self.z_mean_.copy(), "kernel": self._streaming_kernel()}
+
+    def _streaming_kernel(self):
+        """The fitted network as a :class:`_StreamingKernel` (built once per fit, not pickled)."""
+        kernel = self.__dict__.get("_kernel")
+        if kernel is None:
+            kernel = self._kernel = _StreamingKernel(self.net_)
+        return kernel
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_kernel", None)  # views of net_'s weights: rebuilt on the next init_state
+        return state
 
     def step(self, state, z_t):
         torch = _torch()
@@ -270,8 +314,8 @@ class SHRED(Estimator):
         else:
             win = np.concatenate([win[1:], zs[None]], axis=0)
         with torch.inference_mode():
-            coeffs = self.net_(torch.from_numpy(win)[None]).numpy()[0].astype(np.float64)
-        return {"window": win, "last": z}, self._decode(coeffs)
+            coeffs = state["kernel"](torch.from_numpy(win)[None]).numpy()[0].astype(np.float64)
+        return {"window": win, "last": z, "kernel": state["kernel"]}, self._decode(coeffs)
 
     def estimate(self, Z, scenario=None):
         return self.estimate_many(np.asarray(Z)[None])[0]

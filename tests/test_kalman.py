@@ -65,22 +65,53 @@ def proc():
     return GridProcess(d.problem.grid, (16, 39), 0.02, 2, 0.05, d.test.scenarios[0], True)
 
 
-def test_jacobians_central_forward_and_propagation_agree(proc):
+def test_jacobians_forward_central_and_propagation_agree(proc):
     y = proc.y0()
     y = y + 1e-3 * np.random.default_rng(2).standard_normal(len(y)) * np.abs(y).clip(1e-2)
     ctx = proc.ctx_after(0.0)
-    A = proc.jacobian_rhs(y, ctx)
-    eps = 1e-7 * (1 + np.abs(y))
-    f0 = proc.rhs(y[None], ctx)[0]
-    A_fwd = ((proc.rhs(y[None] + np.diag(eps), ctx) - f0) / eps[:, None]).T
-    scale = np.abs(A).max()
-    assert np.abs(A - A_fwd).max() < 1e-4 * scale
+    A = proc.jacobian_rhs(y, ctx)  # forward differences
+    eps = 1e-6 * (1 + np.abs(y))
+    A_central = ((proc.rhs(y[None] + np.diag(eps), ctx) - proc.rhs(y[None] - np.diag(eps), ctx))
+                 / (2 * eps[:, None])).T
+    assert np.abs(A - A_central).max() < 1e-4 * np.abs(A).max()
+    # H: forward differences in the EMF and lag states only; every other column is zero
+    H = proc.jacobian_measure(y, 0.5)
+    H_central = ((proc.measure(y[None] + np.diag(eps), 0.5) - proc.measure(y[None] - np.diag(eps), 0.5))
+                 / (2 * eps[:, None])).T
+    assert np.abs(H - H_central).max() < 1e-4 * np.abs(H).max()
     F = proc.transition(y, 0.0, 0.02)
     d = 1e-6 * np.random.default_rng(3).standard_normal(len(y))
     step = proc.propagate(np.stack([y + d, y - d]), 0.0, 0.02)
     # F is the linearisation at the start of the frame; along the 20 ms the Jacobian drifts a little
     np.testing.assert_allclose((step[0] - step[1]) / 2, F @ d, atol=1e-2 * np.abs(F @ d).max())
 
+
+
+@pytest.mark.parametrize("inward", [False, True])
+def test_jacobian_of_a_state_within_eps_of_its_limit(proc, inward):
+    """A governor valve a few 1e-9 above its lower limit (as after a load rejection, where the paper
+    data set's EKF diverged): a central difference steps across the limit and its gate switches,
+    d/(2 eps) ~ 5e3/s. Moving out it is held (row 0); moving in, the slope is one-sided, inside."""
+    m = proc.m
+    j = np.arange(proc.n)[m.sl["p1"]][0]
+    y = proc.y0()
+    y[j] = m.VMIN[0] + 3e-9
+    # the valve's derivative is (P0 - dw/R - p1)/T1: a speed of 1 +- 0.01 points it out or in
+    y[m.sl["omega"].start] = 0.99 if inward else 1.01
+    ctx = proc.ctx_after(0.0)
+    f0 = proc.rhs(y[None], ctx)[0]
+    assert (f0[j] > 0) == inward
+    A = proc.jacobian_rhs(y, ctx)
+    if inward:
+        yj = y.copy()
+        yj[j] += 1e-4
+        slope = (proc.rhs(yj[None], ctx)[0] - f0) / 1e-4
+        np.testing.assert_allclose(A[:, j], slope, atol=1e-3 * np.abs(slope).max())
+        assert A[j, j] == pytest.approx(-1.0 / m.T1[0], rel=1e-4)
+    else:
+        assert not A[j].any()
+    F = proc.transition(y, 0.0, 0.02)
+    assert np.abs(F[:, j]).max() < 2.0  # the valve's column of the frame map stays O(1)
 
 def _all_pmus(alpha=0.01):
     d = check_data()
