@@ -20,11 +20,12 @@ FRAME_MS = 20.0
 
 
 def _layout_order(layouts):
-    def key(lay):
+    def key(lay):  # A1..A8, B1..B9, other names, then unions of clusters (ensembles)
         head = lay.split("+")[0]
+        union = "+" in lay
         if head[:1] in "AB" and head[1:].isdigit():
-            return (0 if head[0] == "A" else 1, int(head[1:]), lay)
-        return (2, 0, lay)
+            return (union, 0 if head[0] == "A" else 1, int(head[1:]), lay)
+        return (union, 2, 0, lay)
 
     return sorted(set(layouts), key=key)
 
@@ -34,8 +35,13 @@ def _fmt(values):
     if not values:
         return "–"
     if len(values) == 1:
-        return f"{values[0]:.3f}"
-    return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+        return _num(values[0])
+    return f"{_num(np.mean(values))} ± {_num(np.std(values))}"
+
+
+def _num(v):
+    """Three decimals; two significant digits below 0.01 (an EKF's 0.0003 % is not 0)."""
+    return f"{v:.3f}" if v == 0 or abs(v) >= 0.01 else f"{v:.2g}"
 
 
 def _est_order(df):
@@ -69,7 +75,7 @@ def class_table(df: pd.DataFrame) -> str:
     for _, r in grouped.iterrows():
         point = ", ".join(f"{k}={r[k]}" for k in AXES if not (k == "topology_known" and r[k]) and r[k] not in (0, 0.0))
         rows.append([r["estimator"], r["layout"] + (f" ({point})" if point else "")] +
-                    [f"{r[c]:.3f}" for c in cols])
+                    [_num(r[c]) for c in cols])
     return tabulate(rows, headers=["estimator", "layout"] + [c.replace("l2rel_", "") for c in cols],
                     tablefmt="github")
 
@@ -114,7 +120,9 @@ def latency_table(df: pd.DataFrame) -> str:
                                    "fit median [s]", "fit max [s]"], tablefmt="github")
 
 
-def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = ()) -> str:
+def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),
+           rebuilt_by: str | None = None) -> str:
+    """The leaderboard markdown; ``command`` reproduces the results, ``rebuilt_by`` (if any) rebuilt this file."""
     env = {k[4:]: df[k].iloc[0] for k in df.columns if k.startswith("env_")}
     parts = [f"# Leaderboard: {suite_name}", ""]
     n_test = df["n_test_scenarios"].dropna()
@@ -137,5 +145,6 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
               f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
               f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
               f", filterpy {env.get('version_filterpy', '?')}.", "",
-              f"Reproduce: `{command}`", ""]
+              f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
+                                           if rebuilt_by else ""), ""]
     return "\n".join(parts)

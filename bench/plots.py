@@ -70,8 +70,11 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     ok = df[(df["status"] == "ok") & df["key"].notna()]
     if ok.empty:
         return None
-    layout = _layout_order(ok["layout"])[-1]  # the sparsest named layout shown
-    sub = ok[(ok["layout"] == layout) & (ok["noise"] == ok["noise"].min())]
+    order = _layout_order(ok["layout"])
+    layout = ([lay for lay in order if "+" not in lay] or order)[-1]  # the sparsest named layout shown
+    # with it, the ensembles over unions of clusters that include it (the paper's mean reconstruction)
+    in_union = ok["layout"].map(lambda lay: "+" in lay and layout in lay.split("+"))
+    sub = ok[((ok["layout"] == layout) | in_union) & (ok["noise"] == ok["noise"].min())]
     panels = [f"{k}_{b}" for k in ("V", "f", "theta") for b in ("12", "16", "28", "39")] + \
         [f"{k}_{g}" for g in ("G01", "G05") for k in ("omega", "delta", "psi1d", "psi1q", "psi2q", "psifd")]
     names = list(variable_names)
@@ -95,7 +98,9 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     for ax in axes.flat[len(panels):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"Reconstruction of one test fault, layout {layout}")
+    unions = sorted(set(sub.loc[in_union, "layout"]))
+    fig.suptitle(f"Reconstruction of one test fault, layout {layout}"
+                 + (f" (ensembles on {', '.join(unions)})" if unions else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

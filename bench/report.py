@@ -15,9 +15,22 @@ from .leaderboard import render
 LEADERBOARDS = Path(__file__).resolve().parents[1] / "leaderboards"
 
 
+RUN_COMMAND = "run_command.txt"  # beside the results: the command that produced them
+
+
 def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Path:
+    """Leaderboard and plots of the results in ``results_dir``. ``command`` is the command line
+    that called this: a ``dsebench run`` is recorded beside the results, so that a leaderboard
+    rebuilt later by ``dsebench report`` still names the run that reproduces its numbers."""
     results_dir = Path(results_dir)
     df = read_results(results_dir)
+    record = results_dir / RUN_COMMAND
+    rebuilt_by = None
+    if command.startswith("dsebench run "):
+        atomic_write(record, lambda p: Path(p).write_text(command + "\n"))
+    else:
+        command, rebuilt_by = (record.read_text().strip() if record.exists() else f"dsebench run {suite_name}",
+                               command)
     out = Path(out_dir) if out_dir else LEADERBOARDS
     out.mkdir(parents=True, exist_ok=True)
     made = []
@@ -29,7 +42,7 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
         if fn(path) is not None:
             made.append(path.name)
     md = out / f"{suite_name}.md"
-    text = render(df, suite_name, command, made)
+    text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by)
     atomic_write(md, lambda p: Path(p).write_text(text))
     return md
 

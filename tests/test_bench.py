@@ -130,6 +130,10 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     again = (lb / "tiny.md").read_text()
     cut = lambda s: s.split("Reproduce:")[0]  # noqa: E731
     assert cut(again) == cut(md)
+    # and still names the run that reproduces the numbers, beside the report that rebuilt the file
+    run_line = md.split("Reproduce: ")[1].splitlines()[0]
+    assert again.split("Reproduce: ")[1].startswith(run_line + " (this file rebuilt")
+    assert f"`dsebench report {out}" in again
 
 
 def test_only_selects_cells(tmp_path):
