@@ -49,9 +49,9 @@ def environment() -> dict:
     except Exception:  # torch missing or broken: still describe the machine
         threads = None
     commit = _git("rev-parse", "HEAD")
-    # dirty = the code differs from the commit; the leaderboards a run writes itself do not count
-    # (otherwise the second suite of `run a; run b` is always "dirty" because of the first's files)
-    dirty = _git("status", "--porcelain", "--", ".", ":(exclude)leaderboards")
+    # dirty = the code or data differs from the commit. Prose does not count (docs/), nor the
+    # leaderboards a run writes itself: else the second suite of `run a; run b` is always "dirty"
+    dirty = _git("status", "--porcelain", "--", ".", ":(exclude)leaderboards", ":(exclude)docs")
     return {"commit": commit or "unknown", "dirty": bool(dirty) if dirty is not None else None,
             "python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
             "cpu_count": os.cpu_count(), "torch_threads": threads, "gpu": gpu or "none",
