@@ -292,10 +292,10 @@ class SHRED(Estimator):
 
     def _streaming_kernel(self):
         """The fitted network as a :class:`_StreamingKernel` (built once per fit, not pickled)."""
-        kernel = self.__dict__.get("_kernel")
-        if kernel is None:
-            kernel = self._kernel = _StreamingKernel(self.net_)
-        return kernel
+        cached = self.__dict__.get("_kernel")
+        if cached is None or cached[0] is not self.net_:  # a refit (or load) made a new network
+            cached = self._kernel = (self.net_, _StreamingKernel(self.net_))
+        return cached[1]
 
     def __getstate__(self):
         state = dict(self.__dict__)

@@ -135,6 +135,24 @@ def check_step_loop_equals_estimate(est, data):
     assert np.max(np.abs(many[0] - batch) / scale) < 1e-5, "estimate_many differs from estimate"
 
 
+def check_refit_replaces_the_fit(est, data):
+    """A second fit, on other data, leaves nothing of the first (weights, scalers, a cached
+    inference kernel): its step loop equals that of a fresh fit with the same data and seed."""
+    z, sc = _stream(data)
+
+    def looped(e):
+        state, out = e.init_state(sc), np.empty((z.shape[0], data.problem.n_vars))
+        for t in range(z.shape[0]):
+            state, out[t] = e.step(state, z[t])
+        return out
+
+    e = est.clone().fit(data.problem, data.val, data.train, seed=1)  # the first fit: other data, other seed
+    looped(e)  # used once, so that whatever it caches for streaming exists
+    e.fit(data.problem, data.train, data.val, seed=0)
+    assert np.allclose(looped(e), looped(_fit(est, data, seed=0)), rtol=1e-9, atol=1e-12), \
+        "after a second fit the estimates still depend on the first"
+
+
 def check_same_seed_same_output(est, data):
     z, sc = _stream(data)
     a = _fit(est, data, seed=3).estimate(z, sc)
@@ -184,6 +202,7 @@ CHECKS = (
     check_not_fitted_error,
     check_output_shape_dtype_finite,
     check_step_loop_equals_estimate,
+    check_refit_replaces_the_fit,
     check_same_seed_same_output,
     check_causal,
     check_nan_tolerated,
