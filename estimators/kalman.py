@@ -28,11 +28,12 @@ Documented rules, never tuned per scenario:
   with its angles aligned to the first PMU frame (the mean angle offset at the PMU buses),
   then corrected by the update with that frame. The true state is never used.
 
-EKF: the transition Jacobian is the product over the frame's RK4 sub-steps of Phi(A_i h_i),
-A_i = d(rhs)/dy at the state where the sub-step starts (central differences, one batched call
-of 2n states) and Phi the RK4 stability polynomial, i.e. the linearisation of the RK4 steps
-along the trajectory, through any event; the measurement Jacobian H by central differences. ``tests/test_kalman.py`` checks A against forward differences and F
-against finite differences of the nonlinear propagation.
+EKF: the transition Jacobian is F = Phi(A h)^substeps with A = d(rhs)/dy at the frame's start
+(forward differences, one batched call of n + 1 states) and Phi the RK4 stability polynomial;
+a frame split by an event takes the product of Phi(A_i h_i) over its sub-steps, each A_i where
+its sub-step starts, in the topology of that sub-step. The measurement Jacobian H by forward
+differences in the states the PMUs see. ``tests/test_kalman.py`` checks A and H against central
+differences and F against finite differences of the nonlinear propagation.
 
 UKF: filterpy's UnscentedKalmanFilter with Van der Merwe sigma points, all 2n + 1 of them
 propagated and measured as one batched call (:class:`estimators.kalman_core.BatchUKF`), and
@@ -216,11 +217,7 @@ class GridProcess:
         pert = np.concatenate([y + np.diag(eps), y[None]])
         f = self.rhs(pert, ctx)
         f0 = f[-1]
-        d = f[:n] - f0
-        # the lag rows are (theta - z)/Tf with theta - z wrapped to +-pi: difference them as angles,
-        # or a perturbation across the wrap (a faulted bus's angle is arbitrary) gives 2 pi / eps
-        d[:, self.nx:] = _wrap_rad(d[:, self.nx:] * self.tf) / self.tf
-        A = (d / eps[:, None]).T
+        A = (self._wrap_lag_rates(f[:n] - f0) / eps[:, None]).T
         for block, lo, hi in (("vr", self.m.VRMIN, self.m.VRMAX), ("p1", self.m.VMIN, self.m.VMAX)):
             idx = np.arange(n)[self.m.sl[block]]
             near_lo, near_hi = y[idx] <= lo + eps[idx], y[idx] >= hi - eps[idx]
@@ -233,11 +230,16 @@ class GridProcess:
             for j in idx[inward]:
                 yj = y.copy()
                 yj[j] -= eps[j]
-                dj = f0 - self.rhs(yj[None], ctx)[0]
-                dj[self.nx:] = _wrap_rad(dj[self.nx:] * self.tf) / self.tf
-                A[:, j] = dj / eps[j]
+                A[:, j] = self._wrap_lag_rates(f0 - self.rhs(yj[None], ctx)[0]) / eps[j]
             A[idx[held], :] = 0.0
         return A
+
+    def _wrap_lag_rates(self, d):
+        """Differences of rhs values (..., n), in place: the lag entries are (theta - z)/Tf with
+        theta - z wrapped to +-pi, so they are differenced as angles (a perturbation across the
+        wrap, where a faulted bus's angle is arbitrary, would give 2 pi / eps)."""
+        d[..., self.nx:] = _wrap_rad(d[..., self.nx:] * self.tf) / self.tf
+        return d
 
     def transition(self, y, t0, t1):
         """F, the linearisation of the RK4 sub-steps from t0 to t1 along the trajectory from y."""
