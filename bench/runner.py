@@ -41,19 +41,6 @@ def dataset_for(suite_dataset: dict):
     return _CACHE[key]
 
 
-def _scenarios(ds):
-    from grid_models.dynamics import Fault
-    from grid_models.simulate import Scenario
-
-    z = ds.manifest["spec"]["fault_impedance"]
-    out = []
-    for r in ds.scenarios.itertuples():
-        out.append(Scenario(outages=(r.outage,) if r.outage else (),
-                            fault=Fault(branch=r.fault_line, location=float(r.location), z_pu=z),
-                            t_fault=float(r.t_fault), t_clear=float(r.t_fault) + float(r.clear_s), trip=bool(r.trip)))
-    return out
-
-
 def layout_buses(layout: str, case) -> list[int]:
     from grid_models.layouts import resolve_layout
 
@@ -134,7 +121,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path) -> dict:
     buses = layout_buses(cell.layout, case)
     Z, _ = ds.measurements(buses, PMUModel(alpha=cell.noise, dropout=cell.dropout), seed=cell.seed)
     X = np.asarray(ds.X, dtype=np.float64)
-    scen = _scenarios(ds)
+    scen = ds.scenario_list()
     est = build_estimator(cell, case)
     grid = GridModel(case) if "grid_model" in est.needs else None
     problem = Problem(tuple(buses), tuple(channel_names(buses)), tuple(ds.variable_names),

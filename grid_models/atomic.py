@@ -27,5 +27,16 @@ def save_npz(path, **arrays) -> None:
     """np.savez to exactly ``path`` (np.savez appends .npz to a bare name)."""
     import numpy as np
 
+    _to_exact_path(path, np.savez, **arrays)
+
+
+def save_npy(path, array) -> None:
+    """np.save to exactly ``path`` (np.save appends .npy to a bare name, e.g. a temporary one)."""
+    import numpy as np
+
+    _to_exact_path(path, np.save, array)
+
+
+def _to_exact_path(path, save, *args, **kwargs):
     with open(path, "wb") as fh:
-        np.savez(fh, **arrays)
+        save(fh, *args, **kwargs)

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_write, save_npz
+from .atomic import atomic_write, save_npy, save_npz
 from .progress import progress_bar
 from .dynamics import Fault, GridModel
 from .errors import DsebenchError
@@ -170,12 +170,18 @@ def draw_candidate(model: GridModel, configs: list[tuple], spec: DatasetSpec, k:
     trip = bool(rng.random() < spec.trip_probability)
     if trip and not _connected_without(model, set(outages) | {line}):
         trip = False  # opening this line would island part of the grid: clear by removing the fault
-    scen = Scenario(outages=outages, fault=Fault(branch=line, location=location, z_pu=spec.fault_impedance),
-                    t_fault=spec.t_fault, t_clear=spec.t_fault + clear, trip=trip)
     row = {"candidate": k, "configuration": c, "outage": outages[0] if outages else "",
            "fault_line": line, "location": location, "t_fault": spec.t_fault, "clear_s": clear, "trip": trip,
            "seed": f"{spec.seed}:{k}"}
-    return scen, row
+    return scenario_from_row(row, spec.fault_impedance), row
+
+
+def scenario_from_row(row, z_pu) -> Scenario:
+    """The Scenario that a row of ``scenarios.csv`` describes (configurations have at most one outage)."""
+    return Scenario(outages=(row["outage"],) if row["outage"] else (),
+                    fault=Fault(branch=row["fault_line"], location=float(row["location"]), z_pu=z_pu),
+                    t_fault=float(row["t_fault"]), t_clear=float(row["t_fault"]) + float(row["clear_s"]),
+                    trip=bool(row["trip"]))
 
 
 # ---- building ---------------------------------------------------------------------------------
@@ -194,12 +200,6 @@ def _simulate_chunk(spec: DatasetSpec, configs, start: int, stop: int):
     rows = [dict(r, stable=bool(st), t_unstable=float(tu)) for (_, r), st, tu in
             zip(drawn, res.stable, res.t_unstable)]
     return start, stop, res.full_state().astype(np.float32), res.t, rows
-
-
-def _save(path, fn, *args, **kwargs):
-    """np.save to exactly ``path`` (it would append .npy to a bare name)."""
-    with open(path, "wb") as fh:
-        fn(fh, *args, **kwargs)
 
 
 class Chunks:
@@ -368,8 +368,8 @@ UNITS = {"V": "p.u.", "theta": "deg", "f": "p.u. of nominal frequency", "omega":
 def _write_dataset(out: Path, spec, key, X, t, variables, scen, configs, *, n_candidates, build_s):
     files = {}
     for name, writer in (
-        ("X.npy", lambda p: _save(p, np.save, X)),
-        ("t.npy", lambda p: _save(p, np.save, t)),
+        ("X.npy", lambda p: save_npy(p, X)),
+        ("t.npy", lambda p: save_npy(p, t)),
         ("variables.csv", lambda p: variables.to_csv(p, index=False)),
         ("scenarios.csv", lambda p: scen.to_csv(p, index=False)),
     ):
@@ -423,6 +423,11 @@ class Dataset:
     @property
     def rate(self) -> float:
         return float(self.manifest["rate_hz"])
+
+    def scenario_list(self) -> list[Scenario]:
+        """Every scenario as the simulator's Scenario (events and topology), in the order of ``X``."""
+        z = self.manifest["spec"]["fault_impedance"]
+        return [scenario_from_row(r, z) for r in self.scenarios.to_dict("records")]
 
     def split_index(self, name: str) -> np.ndarray:
         if name not in ("train", "val", "test"):

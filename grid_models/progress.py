@@ -1,20 +1,10 @@
-"""A tqdm progress bar, or a silent stand-in when progress output is off (JSON mode, workers, tests)."""
+"""A tqdm progress bar that can be switched off (JSON mode, workers, tests)."""
 
 from __future__ import annotations
 
 
-class _Silent:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
-
 def progress_bar(total: int, enabled: bool = True, **kwargs):
-    """tqdm(total=..., **kwargs) if enabled, else an object with the same update/close."""
-    if not enabled:
-        return _Silent()
+    """tqdm(total=..., **kwargs); when not ``enabled``, tqdm's own disabled bar (update/close do nothing)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, **kwargs)
+    return tqdm(total=total, disable=not enabled, **kwargs)
