@@ -65,6 +65,20 @@ def hold_fill(Z: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     return np.where(idx < 0, np.broadcast_to(fallback, Z.shape), filled)
 
 
+def _native_bf16(device) -> bool:
+    """Whether ``device`` computes bfloat16 natively (CPU: AVX512-BF16 or AMX through oneDNN; CUDA:
+    Ampere or newer). Elsewhere bf16 autocast is emulated and slower than float32."""
+    torch = _torch()
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported(including_emulation=False))
+    if device.type != "cpu":
+        return False
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a private probe: absent from some builds
+        return False
+
+
 def _build_net(n_in, n_out, lags, hidden, layers, sizes, dropout, recurrent):
     return _net_class()(n_in, n_out, hidden, layers, sizes, dropout, recurrent)
 
@@ -105,10 +119,12 @@ def _net_class():
 
 
 class _StreamingKernel:
-    """The trained network's forward pass for one window, as direct calls of torch's LSTM and
-    linear operators on its detached weights: the same operations and numbers as the module (to
-    float32 rounding), without the dispatch of its eight nn.Modules, which is a quarter of a
-    0.3 ms streaming step on one CPU core (bench/perf/shred.py). Eval mode: dropout is the identity."""
+    """The trained network's forward pass for one window, as lean as CPU inference allows: the
+    LSTM is one direct call of torch's operator (the one nn.LSTM.forward calls) on the detached
+    weights; the decoder MLP is three float32 numpy matrix products. The same operations as the
+    module (to float32 rounding) without the dispatch of its eight nn.Modules and of five small
+    torch operators, which together were 0.1 ms of a 0.3 ms step on one CPU core
+    (bench/perf/shred.py --latency-only). Eval mode: dropout is the identity."""
 
     def __init__(self, net):
         torch = _torch()
@@ -119,21 +135,25 @@ class _StreamingKernel:
             self.layers = lstm.num_layers
             self.h0 = torch.zeros(lstm.num_layers, 1, lstm.hidden_size)
         linear = [m for m in net.decoder if isinstance(m, torch.nn.Linear)]
-        self.wb = [(m.weight.detach().t().contiguous(), m.bias.detach()) for m in linear]
+        self.wb = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linear]
 
-    def __call__(self, x):  # x: (1, lags, n_in) float32 -> (1, rank)
-        torch = _torch()
+    def __call__(self, window):
+        """window: (lags, n_in) float32, standardised, oldest frame first -> (rank,) float32."""
         if self.recurrent:
-            # torch.lstm is the operator nn.LSTM.forward calls (biases, layers, dropout 0,
-            # not training, unidirectional, batch first)
-            _, h, _ = torch.lstm(x, (self.h0, self.h0), self.weights, True, self.layers, 0.0, False, False, True)
-            y = h[-1]
+            torch = _torch()
+            with torch.inference_mode():
+                # arguments: biases, layers, dropout 0, not training, unidirectional, batch first
+                _, h, _ = torch.lstm(torch.from_numpy(window)[None], (self.h0, self.h0), self.weights,
+                                     True, self.layers, 0.0, False, False, True)
+            y = h[-1, 0].numpy()
         else:
-            y = x[:, -1]
+            y = window[-1]
         for w, b in self.wb[:-1]:
-            y = torch.relu(torch.addmm(b, y, w))
+            y = y @ w
+            y += b
+            np.maximum(y, 0.0, out=y)
         w, b = self.wb[-1]
-        return torch.addmm(b, y, w)
+        return y @ w + b
 
 
 class SHRED(Estimator):
@@ -152,8 +172,9 @@ class SHRED(Estimator):
     recurrent = True
 
     def __init__(self, lags=35, hidden_size=64, num_layers=2, decoder_sizes=(350, 400), dropout=0.1, energy=0.99,
-                 epochs=30, patience=6, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
-                 val_windows=8192, device="auto", threads=None):
+                 epochs=45, patience=10, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
+                 val_windows=8192, lr_schedule="constant", train_precision="auto", device="auto",
+                 threads=None):
         self.lags = lags
         self.hidden_size = hidden_size
         self.num_layers = num_layers
@@ -167,6 +188,8 @@ class SHRED(Estimator):
         self.weight_decay = weight_decay
         self.window_fraction = window_fraction
         self.val_windows = val_windows
+        self.lr_schedule = lr_schedule
+        self.train_precision = train_precision
         self.device = device
         self.threads = threads
 
@@ -196,6 +219,10 @@ class SHRED(Estimator):
 
     def _fit(self, problem, train, val, seed):
         torch = _torch()
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
+        if self.train_precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"train_precision must be 'auto', 'fp32' or 'bf16', not {self.train_precision!r}")
         if self.threads:
             torch.set_num_threads(int(self.threads))
         torch.manual_seed(seed)
@@ -218,6 +245,9 @@ class SHRED(Estimator):
         self.singular_values_ = np.sqrt(evals[: self.rank_])
 
         dev = self._device()
+        # "auto": bf16 autocast where the device computes it natively (1.5x faster LSTM training
+        # on this project's CPUs), float32 elsewhere; inference is always float32
+        bf16 = (self.train_precision == "bf16") or (self.train_precision == "auto" and _native_bf16(dev))
         net = _build_net(C, self.rank_, self._lags, self.hidden_size, self.num_layers, tuple(self.decoder_sizes),
                          self.dropout, self.recurrent).to(dev)
         opt = torch.optim.AdamW(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)
@@ -241,6 +271,9 @@ class SHRED(Estimator):
 
         n_windows = n * T
         per_epoch = max(self.batch_size, int(round(self.window_fraction * n_windows)))
+        n_steps = int(self.epochs) * -(-per_epoch // self.batch_size)
+        sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n_steps)
+                 if self.lr_schedule == "cosine" else None)
         gen = torch.Generator().manual_seed(seed)
         best, best_loss, bad_epochs = None, np.inf, 0
         history = []
@@ -251,10 +284,14 @@ class SHRED(Estimator):
             total = 0.0
             for k in range(0, per_epoch, self.batch_size):
                 xb, yb = batch(zt, yt, pick[k:k + self.batch_size], T)
-                loss = torch.mean((net(xb) - yb) ** 2)
+                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+                    out = net(xb)
+                loss = torch.mean((out.float() - yb) ** 2)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                if sched is not None:
+                    sched.step()
                 total += loss.item() * len(xb)
             train_loss = total / per_epoch
             if val is None:
@@ -266,7 +303,9 @@ class SHRED(Estimator):
                 vl = 0.0
                 for k in range(0, len(val_idx), 4096):
                     xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
-                    vl += float(torch.sum(torch.mean((net(xb) - yb) ** 2, dim=1)))
+                    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+                        out = net(xb)
+                    vl += float(torch.sum(torch.mean((out.float() - yb) ** 2, dim=1)))
                 val_loss = vl / len(val_idx)
             history.append((epoch, train_loss, val_loss))
             if val_loss < best_loss - 1e-12:
@@ -303,18 +342,19 @@ class SHRED(Estimator):
         return state
 
     def step(self, state, z_t):
-        torch = _torch()
         z = np.asarray(z_t, dtype=np.float64)
         bad = np.isnan(z)
-        z = np.where(bad, state["last"], z)
+        if bad.any():  # zero-order hold of the last valid value, as in training
+            z = np.where(bad, state["last"], z)
         zs = ((z - self.z_mean_) / self.z_std_).astype(np.float32)
-        win = state["window"]
-        if win is None:  # first frame: pad with it, as in training
+        old = state["window"]
+        if old is None:  # first frame: pad with it, as in training
             win = np.repeat(zs[None], self._lags, axis=0)
         else:
-            win = np.concatenate([win[1:], zs[None]], axis=0)
-        with torch.inference_mode():
-            coeffs = state["kernel"](torch.from_numpy(win)[None]).numpy()[0].astype(np.float64)
+            win = np.empty_like(old)
+            win[:-1] = old[1:]
+            win[-1] = zs
+        coeffs = state["kernel"](win).astype(np.float64)
         return {"window": win, "last": z, "kernel": state["kernel"]}, self._decode(coeffs)
 
     def estimate(self, Z, scenario=None):

@@ -67,9 +67,33 @@ def test_svd_rank_and_hold_fill():
     np.testing.assert_array_equal(out[0], [[7, 1], [2, 1], [2, 1], [3, 4]])
 
 
+def test_shred_training_options_take_effect_and_are_seeded():
+    d = check_data()
+    z = d.test.Z[0]
+
+    def fit(**options):
+        return SHRED(lags=4, **FAST, **options).fit(d.problem, d.train, d.val, seed=3).estimate(z)
+
+    fp32, bf16 = fit(train_precision="fp32"), fit(train_precision="bf16")
+    cosine = fit(train_precision="bf16", lr_schedule="cosine")
+    np.testing.assert_array_equal(bf16, fit(train_precision="bf16"))  # seeded: identical
+    assert np.isfinite(fp32).all() and np.isfinite(bf16).all() and np.isfinite(cosine).all()
+    assert not np.array_equal(fp32, bf16) and not np.array_equal(bf16, cosine)
+
+
+@pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16")])
+def test_shred_rejects_unknown_training_options(bad):
+    d = check_data()
+    key = next(iter(bad))
+    with pytest.raises(ValueError, match=key):
+        SHRED(**FAST, **bad).fit(d.problem, d.train, d.val)
+
+
 def test_shred_fit_details():
     d = check_data()
-    est = SHRED(lags=5, epochs=4, patience=1, window_fraction=0.5).fit(d.problem, d.train, d.val, seed=1)
+    # float32 training: the recorded validation losses are recomputed below to 1e-4
+    est = SHRED(lags=5, epochs=4, patience=1, window_fraction=0.5, train_precision="fp32").fit(
+        d.problem, d.train, d.val, seed=1)
     assert 1 <= est.rank_ <= 177 and est.basis_.shape == (177, est.rank_)
     np.testing.assert_allclose(est.basis_.T @ est.basis_, np.eye(est.rank_), atol=1e-10)
     assert est.history_.shape[1] == 3 and len(est.history_) <= 4
