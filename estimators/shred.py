@@ -18,8 +18,9 @@ measurement (NaN, a PMU dropout) is replaced by the channel's last valid value i
 
 Training: Adam(W), shuffled mini-batches of windows (a seeded random ``window_fraction`` of all
 training windows is drawn anew each epoch), early stopping on the validation loss with the best
-weights restored from a copy (not a reference to the live tensors). Deterministic on CPU for a
-given seed and thread count. Uses a GPU when one is present (``device="auto"``).
+weights restored from a copy (not a reference to the live tensors), in bfloat16 autocast where
+the device computes it natively (inference is float32). Deterministic on CPU for a given seed
+and thread count. Uses a GPU when one is present (``device="auto"``).
 """
 
 from __future__ import annotations
@@ -163,8 +164,10 @@ class SHRED(Estimator):
     ``decoder_sizes`` and ``dropout`` of the MLP; ``energy`` eta of the SVD truncation; ``epochs``
     (maximum), ``patience`` (early stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
     ``window_fraction``: share of all training windows drawn each epoch; ``val_windows``: how
-    many validation windows score each epoch (0: all); ``device``: "auto", "cpu" or "cuda";
-    ``threads``: torch CPU threads (None: leave as is).
+    many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
+    (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
+    device computes bf16 natively, else float32), "fp32" or "bf16", for training only;
+    ``device``: "auto", "cpu" or "cuda"; ``threads``: torch CPU threads (None: leave as is).
     """
 
     name = "shred"
