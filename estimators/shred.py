@@ -267,6 +267,10 @@ class SHRED(Estimator):
         L = self._lags
         offsets = torch.arange(L, device=dev)
 
+        def forward(xb):  # the network's output in float32, under bf16 autocast when chosen
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+                return net(xb).float()
+
         def batch(zp, y, flat_idx, T_):
             s, t = flat_idx // T_, flat_idx % T_
             windows = zp[s[:, None], t[:, None] + offsets]  # (B, L, C): inside one scenario by construction
@@ -287,9 +291,7 @@ class SHRED(Estimator):
             total = 0.0
             for k in range(0, per_epoch, self.batch_size):
                 xb, yb = batch(zt, yt, pick[k:k + self.batch_size], T)
-                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-                    out = net(xb)
-                loss = torch.mean((out.float() - yb) ** 2)
+                loss = torch.mean((forward(xb) - yb) ** 2)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -306,9 +308,7 @@ class SHRED(Estimator):
                 vl = 0.0
                 for k in range(0, len(val_idx), 4096):
                     xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
-                    with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-                        out = net(xb)
-                    vl += float(torch.sum(torch.mean((out.float() - yb) ** 2, dim=1)))
+                    vl += float(torch.sum(torch.mean((forward(xb) - yb) ** 2, dim=1)))
                 val_loss = vl / len(val_idx)
             history.append((epoch, train_loss, val_loss))
             if val_loss < best_loss - 1e-12:
