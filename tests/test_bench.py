@@ -136,6 +136,19 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert f"`dsebench report {out}" in again
 
 
+def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, capsys):
+    suite = tmp_path / "bad.toml"
+    suite.write_text(TINY.split("[[estimators]]")[0]
+                     + '[[estimators]]\nname = "sdn"\nparams = { epochs = 1, lr_schedule = "linear" }\n'
+                     + '[sweep]\nlayout = ["A8"]\n')
+    out, lb = tmp_path / "out", tmp_path / "lb"
+    assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "none of the 1 cells succeeded" in err and "lr_schedule must be" in err and "Traceback" not in err
+    assert read_results(out)["status"].tolist() == ["error"]  # the cell's record is kept
+    assert not (lb / "bad.md").exists()
+
+
 def test_only_selects_cells(tmp_path):
     cells = load_suite(str(_suite(tmp_path))).cells()
     assert len(runner.select(cells, "estimator=EKF,layout=A8")) == 2
