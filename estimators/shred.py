@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .base import TRAINING_DATA, Estimator
+from .window_kernel import WindowKernel
 
 _TORCH = None
 
@@ -117,44 +118,6 @@ def _net_class():
     ShallowRecurrentDecoder.__qualname__ = "ShallowRecurrentDecoder"
     globals()["ShallowRecurrentDecoder"] = ShallowRecurrentDecoder
     return ShallowRecurrentDecoder
-
-
-class _StreamingKernel:
-    """The trained network's forward pass for one window, as lean as CPU inference allows: the
-    LSTM is one direct call of torch's operator (the one nn.LSTM.forward calls) on the detached
-    weights; the decoder MLP is three float32 numpy matrix products. The same operations as the
-    module (to float32 rounding) without the dispatch of its eight nn.Modules and of five small
-    torch operators, which together were 0.1 ms of a 0.3 ms step on one CPU core
-    (bench/perf/shred.py --latency-only). Eval mode: dropout is the identity."""
-
-    def __init__(self, net):
-        torch = _torch()
-        self.recurrent = net.recurrent
-        if self.recurrent:
-            lstm = net.lstm
-            self.weights = [w.detach() for layer in lstm.all_weights for w in layer]
-            self.layers = lstm.num_layers
-            self.h0 = torch.zeros(lstm.num_layers, 1, lstm.hidden_size)
-        linear = [m for m in net.decoder if isinstance(m, torch.nn.Linear)]
-        self.wb = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linear]
-
-    def __call__(self, window):
-        """window: (lags, n_in) float32, standardised, oldest frame first -> (rank,) float32."""
-        if self.recurrent:
-            torch = _torch()
-            with torch.inference_mode():
-                # arguments: biases, layers, dropout 0, not training, unidirectional, batch first
-                _, h, _ = torch.lstm(torch.from_numpy(window)[None], (self.h0, self.h0), self.weights,
-                                     True, self.layers, 0.0, False, False, True)
-            y = h[-1, 0].numpy()
-        else:
-            y = window[-1]
-        for w, b in self.wb[:-1]:
-            y = y @ w
-            y += b
-            np.maximum(y, 0.0, out=y)
-        w, b = self.wb[-1]
-        return y @ w + b
 
 
 class SHRED(Estimator):
@@ -333,15 +296,18 @@ class SHRED(Estimator):
         return {"window": None, "last": self.z_mean_.copy(), "kernel": self._streaming_kernel()}
 
     def _streaming_kernel(self):
-        """The fitted network as a :class:`_StreamingKernel` (built once per fit, not pickled)."""
+        """The fitted network as a numba :class:`WindowKernel` (built once per fit, not pickled): one
+        window in 0.1 ms on a CPU core where torch's LSTM operator alone takes 0.2 ms."""
         cached = self.__dict__.get("_kernel")
         if cached is None or cached[0] is not self.net_:  # a refit (or load) made a new network
-            cached = self._kernel = (self.net_, _StreamingKernel(self.net_))
+            linears = [m for m in self.net_.decoder if isinstance(m, _torch().nn.Linear)]
+            kernel = WindowKernel(self.net_.lstm if self.recurrent else None, linears)
+            cached = self._kernel = (self.net_, kernel)
         return cached[1]
 
     def __getstate__(self):
         state = dict(self.__dict__)
-        state.pop("_kernel", None)  # views of net_'s weights: rebuilt on the next init_state
+        state.pop("_kernel", None)  # numba typed lists do not pickle; rebuilt on the next init_state
         return state
 
     def step(self, state, z_t):

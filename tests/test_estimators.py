@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimators import registry
+from estimators import registry, window_kernel
 from estimators.base import Estimator, NotFittedError
 from estimators.ensemble import Ensemble
 from estimators.shred import SDN, SHRED, hold_fill, svd_rank
@@ -111,6 +111,41 @@ def test_shred_fit_details():
     assert loss == pytest.approx(est.history_[best, 2], rel=1e-4)
     # statistics come from the training split only
     np.testing.assert_allclose(est.x_mean_, d.train.X.reshape(-1, 177).mean(axis=0))
+
+
+def test_window_kernel_tanh_is_within_a_few_float32_ulp():
+    x = np.linspace(-20.0, 20.0, 400001).astype(np.float32)
+    assert np.max(np.abs(window_kernel.tanh(x) - np.tanh(x.astype(np.float64)))) < 3e-7
+    assert np.isnan(window_kernel.tanh(np.array([np.nan]))).all()  # not optimised into a number
+
+
+@pytest.mark.parametrize("layers, sizes, recurrent", [(1, (16,), True), (2, (350, 400), True), (3, (), True),
+                                                      (0, (350, 400), False)])
+def test_window_kernel_equals_the_torch_network(layers, sizes, recurrent):
+    """The numba streaming kernel against the torch module it was built from, on windows whose
+    LSTM gates saturate and whose decoder ReLUs cut (weights scaled up from torch's init)."""
+    import torch
+
+    from estimators.shred import _build_net
+
+    torch.manual_seed(0)
+    lags, n_in = 7, 9
+    net = _build_net(n_in, 11, lags, 32, max(layers, 1), sizes, 0.1, recurrent).eval()
+    with torch.no_grad():
+        for w in net.parameters():
+            w.mul_(3.0)
+    kernel = window_kernel.WindowKernel(net.lstm if recurrent else None,
+                                        [m for m in net.decoder if isinstance(m, torch.nn.Linear)])
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        window = (2.0 * rng.standard_normal((lags if recurrent else 1, n_in))).astype(np.float32)
+        with torch.no_grad():
+            ref = net(torch.from_numpy(window)[None]).numpy()[0]
+        out = kernel(window)
+        assert out.dtype == np.float32 and out.shape == ref.shape
+        np.testing.assert_allclose(out, ref, rtol=0, atol=2e-5 * np.abs(ref).max())
+    window[-1, 3] = np.nan  # a NaN reaches the output instead of vanishing in a ReLU or a clamp
+    assert np.isnan(kernel(window)).all()
 
 
 def test_not_fitted_message():

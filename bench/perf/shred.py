@@ -67,16 +67,29 @@ def run_case(case, estimator, params, seed):
 
 
 def latency(case="A5", steps=3000, repeats=5):
-    """p50 and p99 [ms] of one streaming step, for each of ``repeats`` runs of ``steps`` steps.
+    """p50 and p99 [ms] of one streaming step, for each of ``repeats`` runs of ``steps`` steps, and
+    the p50 of the torch module's forward pass on one window.
 
     Repeated because a shared virtual machine's host adds slow phases: the quietest run is the
     figure of the code, the spread says how noisy the machine was."""
     import torch
 
-    from estimators.shred import SHRED
-
     torch.set_num_threads(1)
     problem, data, _ = _data(case)
+    # one core for everything the step runs (torch, numba, the BLAS it calls), as the target says
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_setaffinity") else None
+    if cores:
+        os.sched_setaffinity(0, {min(cores)})
+    try:
+        return _time_steps(problem, data, steps, repeats)
+    finally:
+        if cores:
+            os.sched_setaffinity(0, cores)  # the training workers forked later get every core
+
+
+def _time_steps(problem, data, steps, repeats):
+    from estimators.shred import SHRED
+
     small = type(data["train"])(data["train"].Z[:40], data["train"].X[:40])
     est = SHRED(epochs=1, window_fraction=0.05).fit(problem, small, None)
     z = data["test"].Z[0]
@@ -91,7 +104,22 @@ def latency(case="A5", steps=3000, repeats=5):
             state, _ = est.step(state, z[k % len(z)])
             times[k] = time.perf_counter() - t0
         runs.append((np.percentile(times, 50) * 1e3, np.percentile(times, 99) * 1e3))
-    return runs
+    return runs, _torch_window_ms(est, state["window"], steps)
+
+
+def _torch_window_ms(est, window, steps):
+    """p50 [ms] of the same window through the torch module (what the step ran before the numba
+    kernel), for the ratio."""
+    import torch
+
+    x = torch.from_numpy(window)[None]
+    times = np.empty(steps)
+    with torch.inference_mode():
+        for k in range(steps):
+            t0 = time.perf_counter()
+            est.net_(x)
+            times[k] = time.perf_counter() - t0
+    return float(np.percentile(times, 50) * 1e3)
 
 
 def main():
@@ -107,11 +135,12 @@ def main():
     ap.add_argument("--latency-only", action="store_true")
     args = ap.parse_args()
 
-    runs = latency()
+    runs, torch_ms = latency()
     p50, p99 = min(runs)
     print(f"SHRED streaming step (A5, L=35, one CPU core): p50 {p50:.3f} ms, p99 {p99:.3f} ms in the quietest "
           f"of {len(runs)} runs (p50 of each: {', '.join(f'{r[0]:.3f}' for r in runs)}) "
           f"(target 0.25 ms; the paper: 1.3 ms on an NVIDIA T600)")
+    print(f"  the same window through the torch module: p50 {torch_ms:.3f} ms, {torch_ms / p50:.1f}x the step")
     if args.latency_only:
         return
     params = {"threads": args.threads}
