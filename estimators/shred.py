@@ -17,8 +17,9 @@ measurement (NaN, a PMU dropout) is replaced by the channel's last valid value i
 (zero-order hold; the training mean before any valid value), in training and in streaming.
 
 Training: Adam(W), shuffled mini-batches of windows (a seeded random ``window_fraction`` of all
-training windows is drawn anew each epoch), early stopping on the validation loss with the best
-weights restored from a copy (not a reference to the live tensors), in bfloat16 autocast where
+training windows is drawn anew each epoch), early stopping on the validation loss, and the
+weights of the epoch with the lowest validation l2,rel (the benchmark's metric) restored from a
+copy (not a reference to the live tensors), in bfloat16 autocast where
 the device computes it natively (inference is float32). Deterministic on CPU for a given seed
 and thread count. Uses a GPU when one is present (``device="auto"``).
 """
@@ -52,6 +53,17 @@ def svd_rank(eigenvalues: np.ndarray, energy: float) -> int:
     """Smallest r with sum(sigma_1..r^2) >= energy * sum(sigma^2); eigenvalues in decreasing order."""
     cum = np.cumsum(eigenvalues) / np.sum(eigenvalues)
     return int(np.searchsorted(cum, energy - 1e-12) + 1)
+
+
+def mean_l2rel(X: np.ndarray, X_hat: np.ndarray) -> float:
+    """The benchmark's score, 100 * ||x_j - x_hat_j|| / ||x_j|| averaged over the variables j
+    (X, X_hat: (samples, n_vars) in physical units), as ``bench.metrics`` computes it (a test keeps
+    the two equal); for model selection on the validation split. Variables that are 0 throughout
+    (no relative error exists) are left out."""
+    norm = np.sqrt(np.sum(X**2, axis=0))
+    err = np.sqrt(np.sum((X - X_hat) ** 2, axis=0))
+    keep = norm > 0
+    return float(100 * np.mean(err[keep] / norm[keep]))
 
 
 def hold_fill(Z: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -130,7 +142,15 @@ class SHRED(Estimator):
     many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
     device computes bf16 natively, else float32), "fp32" or "bf16", for training only;
+    ``ema_decay``: the weights validated and kept are an exponential moving average over the
+    optimiser's steps with this decay (0: the raw weights, as in the original SHRED);
+    ``select_on``: which epoch's weights are kept, the one with the lowest validation "l2rel"
+    (the benchmark's metric, in physical units) or "loss" (the coefficient MSE); training stops
+    after ``patience`` epochs without a lower validation loss either way;
     ``device``: "auto", "cpu" or "cuda"; ``threads``: torch CPU threads (None: leave as is).
+
+    ``history_`` after ``fit``: one row per epoch, (epoch, train loss, validation loss,
+    validation mean l2,rel [%]).
     """
 
     name = "shred"
@@ -139,8 +159,8 @@ class SHRED(Estimator):
 
     def __init__(self, lags=35, hidden_size=64, num_layers=2, decoder_sizes=(350, 400), dropout=0.1, energy=0.99,
                  epochs=45, patience=10, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
-                 val_windows=8192, lr_schedule="constant", train_precision="auto", device="auto",
-                 threads=None):
+                 val_windows=8192, lr_schedule="constant", train_precision="auto", ema_decay=0.995,
+                 select_on="l2rel", device="auto", threads=None):
         self.lags = lags
         self.hidden_size = hidden_size
         self.num_layers = num_layers
@@ -156,6 +176,8 @@ class SHRED(Estimator):
         self.val_windows = val_windows
         self.lr_schedule = lr_schedule
         self.train_precision = train_precision
+        self.ema_decay = ema_decay
+        self.select_on = select_on
         self.device = device
         self.threads = threads
 
@@ -189,6 +211,10 @@ class SHRED(Estimator):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
         if self.train_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"train_precision must be 'auto', 'fp32' or 'bf16', not {self.train_precision!r}")
+        if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
+            raise ValueError(f"ema_decay must be a number in [0, 1) (0: no averaging), not {self.ema_decay!r}")
+        if self.select_on not in ("l2rel", "loss"):
+            raise ValueError(f"select_on must be 'l2rel' or 'loss', not {self.select_on!r}")
         if self.threads:
             torch.set_num_threads(int(self.threads))
         torch.manual_seed(seed)
@@ -226,13 +252,22 @@ class SHRED(Estimator):
             val_idx = np.arange(nv * Tv)
             if self.val_windows and len(val_idx) > self.val_windows:
                 val_idx = np.sort(rng.choice(len(val_idx), self.val_windows, replace=False))
+            x_val = np.asarray(val.X, dtype=np.float64).reshape(nv * Tv, -1)[val_idx]  # physical units
             val_idx = torch.from_numpy(val_idx).to(dev)
         L = self._lags
         offsets = torch.arange(L, device=dev)
 
-        def forward(xb):  # the network's output in float32, under bf16 autocast when chosen
+        # an exponential moving average of the weights over the optimiser's steps is what is
+        # validated, kept and returned: the raw weights' l2rel swings by a third from one epoch to
+        # the next at a steadily falling loss, the average's does not (docs/estimators.md)
+        swa = torch.optim.swa_utils
+        ema = (swa.AveragedModel(net, multi_avg_fn=swa.get_ema_multi_avg_fn(float(self.ema_decay)))
+               if self.ema_decay else None)
+        scored = ema.module if ema is not None else net
+
+        def forward(xb, model=net):  # a network's output in float32, under bf16 autocast when chosen
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-                return net(xb).float()
+                return model(xb).float()
 
         def batch(zp, y, flat_idx, T_):
             s, t = flat_idx // T_, flat_idx % T_
@@ -245,7 +280,7 @@ class SHRED(Estimator):
         sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n_steps)
                  if self.lr_schedule == "cosine" else None)
         gen = torch.Generator().manual_seed(seed)
-        best, best_loss, bad_epochs = None, np.inf, 0
+        best, best_loss, best_score, bad_epochs = None, np.inf, np.inf, 0
         history = []
         t0 = time.perf_counter()
         for epoch in range(int(self.epochs)):
@@ -258,32 +293,40 @@ class SHRED(Estimator):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                if ema is not None:
+                    ema.update_parameters(net)
                 if sched is not None:
                     sched.step()
                 total += loss.item() * len(xb)
             train_loss = total / per_epoch
             if val is None:
-                history.append((epoch, train_loss, np.nan))
-                best = copy.deepcopy(net.state_dict())
+                history.append((epoch, train_loss, np.nan, np.nan))
+                best = copy.deepcopy(scored.state_dict())
                 continue
-            net.eval()
+            scored.eval()
             with torch.no_grad():
-                vl = 0.0
+                vl, coeffs = 0.0, []
                 for k in range(0, len(val_idx), 4096):
                     xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
-                    vl += float(torch.sum(torch.mean((forward(xb) - yb) ** 2, dim=1)))
+                    out = forward(xb, scored)
+                    vl += float(torch.sum(torch.mean((out - yb) ** 2, dim=1)))
+                    coeffs.append(out.cpu().numpy())
                 val_loss = vl / len(val_idx)
-            history.append((epoch, train_loss, val_loss))
-            if val_loss < best_loss - 1e-12:
+            val_l2rel = mean_l2rel(x_val, self._decode(np.concatenate(coeffs).astype(np.float64)))
+            history.append((epoch, train_loss, val_loss, val_l2rel))
+            score = val_l2rel if self.select_on == "l2rel" else val_loss
+            if score < best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
+                best_score = score
+                best = {k: v.detach().clone() for k, v in scored.state_dict().items()}
+            if val_loss < best_loss - 1e-12:  # the loss, smooth where the l2rel is not, says when to stop
                 best_loss, bad_epochs = val_loss, 0
-                best = {k: v.detach().clone() for k, v in net.state_dict().items()}  # a copy, not a reference
             else:
                 bad_epochs += 1
                 if bad_epochs >= self.patience:
                     break
-        net.load_state_dict(best)
-        net.eval()
-        self.net_ = net.to("cpu")
+        scored.load_state_dict(best)
+        scored.eval()
+        self.net_ = scored.to("cpu")
         self.history_ = np.array(history, dtype=float)
         self.fit_seconds_ = time.perf_counter() - t0
 

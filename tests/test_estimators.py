@@ -9,7 +9,7 @@ import pytest
 from estimators import registry, window_kernel
 from estimators.base import Estimator, NotFittedError
 from estimators.ensemble import Ensemble
-from estimators.shred import SDN, SHRED, hold_fill, svd_rank
+from estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, svd_rank
 from estimators.testing import check_data, check_estimator, parametrize_with_checks
 
 FAST = dict(epochs=3, window_fraction=0.5, val_windows=0)
@@ -76,17 +76,57 @@ def test_shred_training_options_take_effect_and_are_seeded():
 
     fp32, bf16 = fit(train_precision="fp32"), fit(train_precision="bf16")
     cosine = fit(train_precision="bf16", lr_schedule="cosine")
+    raw = fit(train_precision="bf16", ema_decay=0.0)  # the raw weights instead of their moving average
     np.testing.assert_array_equal(bf16, fit(train_precision="bf16"))  # seeded: identical
-    assert np.isfinite(fp32).all() and np.isfinite(bf16).all() and np.isfinite(cosine).all()
-    assert not np.array_equal(fp32, bf16) and not np.array_equal(bf16, cosine)
+    assert all(np.isfinite(x).all() for x in (fp32, bf16, cosine, raw))
+    assert not np.array_equal(fp32, bf16) and not np.array_equal(bf16, cosine) and not np.array_equal(bf16, raw)
 
 
-@pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16")])
+@pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16"), dict(select_on="mse"),
+                                 dict(ema_decay=1.0), dict(ema_decay="0.99")])
 def test_shred_rejects_unknown_training_options(bad):
     d = check_data()
     key = next(iter(bad))
     with pytest.raises(ValueError, match=key):
         SHRED(**FAST, **bad).fit(d.problem, d.train, d.val)
+
+
+def test_selection_score_is_the_benchmark_metric():
+    from bench.metrics import summary
+
+    d = check_data()
+    X = d.test.X
+    X_hat = X + np.random.default_rng(0).normal(scale=0.01, size=X.shape) * np.abs(X).mean(axis=(0, 1))
+    names = d.problem.variables
+    expected = summary(X, X_hat, names, ["V"] * len(names))["l2rel"]
+    assert mean_l2rel(X.reshape(-1, X.shape[2]), X_hat.reshape(-1, X.shape[2])) == pytest.approx(expected, rel=1e-12)
+
+
+def _val_scores(est, d):
+    """Validation loss (coefficient MSE) and mean l2rel of a fitted SHRED, over all windows."""
+    import torch
+
+    zv = torch.from_numpy(est._prepare_inputs(d.val.Z))
+    yv = est._targets(d.val.X)
+    n, T = d.val.Z.shape[:2]
+    s, t = (torch.from_numpy(a) for a in np.divmod(np.arange(n * T), T))
+    with torch.no_grad():
+        pred = est.net_(zv[s[:, None], t[:, None] + torch.arange(est.lags)]).numpy()
+    loss = np.mean(np.mean((pred - yv.reshape(n * T, -1)) ** 2, axis=1))
+    return loss, mean_l2rel(d.val.X.reshape(n * T, -1), est._decode(pred.astype(np.float64)))
+
+
+def test_shred_keeps_the_epoch_chosen_by_select_on():
+    d = check_data()
+    # a short, fast-moving training (lr 3e-3, raw weights) in which the two criteria pick different epochs
+    fits = {sel: SHRED(lags=4, epochs=10, patience=10, window_fraction=0.5, lr=3e-3, ema_decay=0.0,
+                       train_precision="fp32", select_on=sel).fit(d.problem, d.train, d.val, seed=2) for sel in ("l2rel", "loss")}
+    h = fits["l2rel"].history_
+    np.testing.assert_array_equal(h, fits["loss"].history_)  # the same training; only the kept epoch differs
+    by_l2rel, by_loss = np.argmin(h[:, 3]), np.argmin(h[:, 2])
+    assert by_l2rel != by_loss, "this seed no longer separates the two criteria: pick another"
+    assert _val_scores(fits["l2rel"], d) == pytest.approx(tuple(h[by_l2rel, 2:]), rel=1e-4)
+    assert _val_scores(fits["loss"], d) == pytest.approx(tuple(h[by_loss, 2:]), rel=1e-4)
 
 
 def test_shred_fit_details():
@@ -96,19 +136,10 @@ def test_shred_fit_details():
         d.problem, d.train, d.val, seed=1)
     assert 1 <= est.rank_ <= 177 and est.basis_.shape == (177, est.rank_)
     np.testing.assert_allclose(est.basis_.T @ est.basis_, np.eye(est.rank_), atol=1e-10)
-    assert est.history_.shape[1] == 3 and len(est.history_) <= 4
-    best = np.nanargmin(est.history_[:, 2])
+    assert est.history_.shape[1] == 4 and len(est.history_) <= 4
+    best = np.nanargmin(est.history_[:, 3])  # the epoch with the lowest validation l2rel
     # the restored weights are those of the best validation epoch, not the last
-    import torch
-
-    zv = torch.from_numpy(est._prepare_inputs(d.val.Z))
-    yv = est._targets(d.val.X)
-    with torch.no_grad():
-        n, T = d.val.Z.shape[:2]
-        s, t = (torch.from_numpy(a) for a in np.divmod(np.arange(n * T), T))
-        pred = est.net_(zv[s[:, None], t[:, None] + torch.arange(5)]).numpy()
-    loss = np.mean(np.mean((pred - yv.reshape(n * T, -1)) ** 2, axis=1))
-    assert loss == pytest.approx(est.history_[best, 2], rel=1e-4)
+    assert _val_scores(est, d) == pytest.approx(tuple(est.history_[best, 2:]), rel=1e-4)
     # statistics come from the training split only
     np.testing.assert_allclose(est.x_mean_, d.train.X.reshape(-1, 177).mean(axis=0))
 
