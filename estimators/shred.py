@@ -142,15 +142,17 @@ class SHRED(Estimator):
     many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
     device computes bf16 natively, else float32), "fp32" or "bf16", for training only;
-    ``ema_decay``: the weights validated and kept are an exponential moving average over the
-    optimiser's steps with this decay (0: the raw weights, as in the original SHRED);
+    ``ema_decay``: an exponential moving average of the weights over the optimiser's steps with
+    this decay is validated beside the raw weights each epoch, and the better kept (0: the raw
+    weights only, as in the original SHRED);
     ``select_on``: which epoch's weights are kept, the one with the lowest validation "l2rel"
     (the benchmark's metric, in physical units) or "loss" (the coefficient MSE); training stops
     after ``patience`` epochs without a lower validation loss either way;
     ``device``: "auto", "cpu" or "cuda"; ``threads``: torch CPU threads (None: leave as is).
 
-    ``history_`` after ``fit``: one row per epoch, (epoch, train loss, validation loss,
-    validation mean l2,rel [%]).
+    After ``fit``: ``history_``, one row per epoch: epoch, training loss, validation loss and
+    mean l2,rel [%] of the averaged weights, the same two of the raw weights (NaN without
+    averaging); ``selected_``: the epoch and the weights ("average" or "raw") kept.
     """
 
     name = "shred"
@@ -269,6 +271,17 @@ class SHRED(Estimator):
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
                 return model(xb).float()
 
+        def validate(model):  # (coefficient MSE, mean l2rel [%]) of a model on the validation windows
+            model.eval()
+            with torch.no_grad():
+                vl, coeffs = 0.0, []
+                for k in range(0, len(val_idx), 4096):
+                    xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
+                    out = forward(xb, model)
+                    vl += float(torch.sum(torch.mean((out - yb) ** 2, dim=1)))
+                    coeffs.append(out.cpu().numpy())
+            return vl / len(val_idx), mean_l2rel(x_val, self._decode(np.concatenate(coeffs).astype(np.float64)))
+
         def batch(zp, y, flat_idx, T_):
             s, t = flat_idx // T_, flat_idx % T_
             windows = zp[s[:, None], t[:, None] + offsets]  # (B, L, C): inside one scenario by construction
@@ -300,31 +313,29 @@ class SHRED(Estimator):
                 total += loss.item() * len(xb)
             train_loss = total / per_epoch
             if val is None:
-                history.append((epoch, train_loss, np.nan, np.nan))
+                history.append((epoch, train_loss, np.nan, np.nan, np.nan, np.nan))
                 best = copy.deepcopy(scored.state_dict())
+                self.selected_ = {"epoch": epoch, "weights": "average" if ema is not None else "raw"}
                 continue
-            scored.eval()
-            with torch.no_grad():
-                vl, coeffs = 0.0, []
-                for k in range(0, len(val_idx), 4096):
-                    xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
-                    out = forward(xb, scored)
-                    vl += float(torch.sum(torch.mean((out - yb) ** 2, dim=1)))
-                    coeffs.append(out.cpu().numpy())
-                val_loss = vl / len(val_idx)
-            val_l2rel = mean_l2rel(x_val, self._decode(np.concatenate(coeffs).astype(np.float64)))
-            history.append((epoch, train_loss, val_loss, val_l2rel))
-            score = val_l2rel if self.select_on == "l2rel" else val_loss
-            if score < best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
-                best_score = score
-                best = {k: v.detach().clone() for k, v in scored.state_dict().items()}
+            # candidates: the averaged weights and, when averaging, the raw ones too (the average
+            # lags behind in a short training: a few hundred steps leave it near the early weights)
+            scores = [validate(scored)] + ([validate(net)] if ema is not None else [])
+            val_loss, val_l2rel = scores[0]
+            raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
+            history.append((epoch, train_loss, val_loss, val_l2rel, *raw))
+            for name, model, (c_loss, c_l2rel) in zip(("average", "raw"), (scored, net), scores):
+                score = c_l2rel if self.select_on == "l2rel" else c_loss
+                if score < best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
+                    best_score = score
+                    best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                    self.selected_ = {"epoch": epoch, "weights": name if ema is not None else "raw"}
             if val_loss < best_loss - 1e-12:  # the loss, smooth where the l2rel is not, says when to stop
                 best_loss, bad_epochs = val_loss, 0
             else:
                 bad_epochs += 1
                 if bad_epochs >= self.patience:
                     break
-        scored.load_state_dict(best)
+        scored.load_state_dict(best)  # the averaged model's module and the raw net: one architecture
         scored.eval()
         self.net_ = scored.to("cpu")
         self.history_ = np.array(history, dtype=float)
@@ -393,7 +404,8 @@ class SHRED(Estimator):
     # ---- persistence ------------------------------------------------------------------------------
     def _fitted_arrays(self):
         return {"z_mean": self.z_mean_, "z_std": self.z_std_, "x_mean": self.x_mean_, "x_std": self.x_std_,
-                "basis": self.basis_, "singular_values": self.singular_values_, "history": self.history_}
+                "basis": self.basis_, "singular_values": self.singular_values_, "history": self.history_,
+                "selected": np.array([self.selected_["epoch"], self.selected_["weights"] == "raw"], dtype=np.int64)}
 
     def _save_extra(self, directory: Path):
         torch = _torch()
@@ -405,6 +417,8 @@ class SHRED(Estimator):
         self.x_mean_, self.x_std_ = arrays["x_mean"], arrays["x_std"]
         self.basis_, self.singular_values_ = arrays["basis"], arrays["singular_values"]
         self.history_ = arrays["history"]
+        epoch, raw = (int(v) for v in arrays["selected"])
+        self.selected_ = {"epoch": epoch, "weights": "raw" if raw else "average"}
         self.rank_ = self.basis_.shape[1]
         net = _build_net(len(self.z_mean_), self.rank_, self._lags, self.hidden_size, self.num_layers,
                          tuple(self.decoder_sizes), self.dropout, self.recurrent)

@@ -72,14 +72,18 @@ def test_shred_training_options_take_effect_and_are_seeded():
     z = d.test.Z[0]
 
     def fit(**options):
-        return SHRED(lags=4, **FAST, **options).fit(d.problem, d.train, d.val, seed=3).estimate(z)
+        return SHRED(lags=4, **FAST, **options).fit(d.problem, d.train, d.val, seed=3)
 
     fp32, bf16 = fit(train_precision="fp32"), fit(train_precision="bf16")
     cosine = fit(train_precision="bf16", lr_schedule="cosine")
-    raw = fit(train_precision="bf16", ema_decay=0.0)  # the raw weights instead of their moving average
-    np.testing.assert_array_equal(bf16, fit(train_precision="bf16"))  # seeded: identical
-    assert all(np.isfinite(x).all() for x in (fp32, bf16, cosine, raw))
-    assert not np.array_equal(fp32, bf16) and not np.array_equal(bf16, cosine) and not np.array_equal(bf16, raw)
+    raw = fit(train_precision="bf16", ema_decay=0.0)  # the raw weights only, no moving average
+    np.testing.assert_array_equal(bf16.estimate(z), fit(train_precision="bf16").estimate(z))  # seeded: identical
+    assert all(np.isfinite(e.estimate(z)).all() for e in (fp32, bf16, cosine, raw))
+    assert not np.array_equal(fp32.estimate(z), bf16.estimate(z))
+    assert not np.array_equal(bf16.estimate(z), cosine.estimate(z))
+    # the same raw training either way; averaging adds the average's scores (columns 2, 3) beside it
+    np.testing.assert_array_equal(raw.history_[:, 2:4], bf16.history_[:, 4:])
+    assert np.isnan(raw.history_[:, 4:]).all() and not np.allclose(bf16.history_[:, 2:4], bf16.history_[:, 4:])
 
 
 @pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16"), dict(select_on="mse"),
@@ -125,8 +129,9 @@ def test_shred_keeps_the_epoch_chosen_by_select_on():
     np.testing.assert_array_equal(h, fits["loss"].history_)  # the same training; only the kept epoch differs
     by_l2rel, by_loss = np.argmin(h[:, 3]), np.argmin(h[:, 2])
     assert by_l2rel != by_loss, "this seed no longer separates the two criteria: pick another"
-    assert _val_scores(fits["l2rel"], d) == pytest.approx(tuple(h[by_l2rel, 2:]), rel=1e-4)
-    assert _val_scores(fits["loss"], d) == pytest.approx(tuple(h[by_loss, 2:]), rel=1e-4)
+    assert _val_scores(fits["l2rel"], d) == pytest.approx(tuple(h[by_l2rel, 2:4]), rel=1e-4)
+    assert _val_scores(fits["loss"], d) == pytest.approx(tuple(h[by_loss, 2:4]), rel=1e-4)
+    assert np.isnan(h[:, 4:]).all()  # no averaging: no second candidate
 
 
 def test_shred_fit_details():
@@ -136,10 +141,13 @@ def test_shred_fit_details():
         d.problem, d.train, d.val, seed=1)
     assert 1 <= est.rank_ <= 177 and est.basis_.shape == (177, est.rank_)
     np.testing.assert_allclose(est.basis_.T @ est.basis_, np.eye(est.rank_), atol=1e-10)
-    assert est.history_.shape[1] == 4 and len(est.history_) <= 4
-    best = np.nanargmin(est.history_[:, 3])  # the epoch with the lowest validation l2rel
-    # the restored weights are those of the best validation epoch, not the last
-    assert _val_scores(est, d) == pytest.approx(tuple(est.history_[best, 2:]), rel=1e-4)
+    h = est.history_
+    assert h.shape[1] == 6 and len(h) <= 4
+    # the restored weights are those of the best validation epoch (not the last), averaged or raw
+    l2rel = np.stack([h[:, 3], h[:, 5]], axis=1)
+    best, raw = np.unravel_index(np.argmin(l2rel), l2rel.shape)
+    assert est.selected_ == {"epoch": best, "weights": "raw" if raw else "average"}
+    assert _val_scores(est, d) == pytest.approx(tuple(h[best, [4, 5] if raw else [2, 3]]), rel=1e-4)
     # statistics come from the training split only
     np.testing.assert_allclose(est.x_mean_, d.train.X.reshape(-1, 177).mean(axis=0))
 
