@@ -143,8 +143,8 @@ class SHRED(Estimator):
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
     device computes bf16 natively, else float32), "fp32" or "bf16", for training only;
     ``ema_decay``: an exponential moving average of the weights over the optimiser's steps with
-    this decay is validated beside the raw weights each epoch, and the better kept (0: the raw
-    weights only, as in the original SHRED);
+    this decay is validated each epoch, beside the raw weights during the first 5 / (1 - decay)
+    optimiser steps, and the better kept (0: the raw weights only, as in the original SHRED);
     ``select_on``: which epoch's weights are kept, the one with the lowest validation "l2rel"
     (the benchmark's metric, in physical units) or "loss" (the coefficient MSE); training stops
     after ``patience`` epochs without a lower validation loss either way;
@@ -152,7 +152,7 @@ class SHRED(Estimator):
 
     After ``fit``: ``history_``, one row per epoch: epoch, training loss, validation loss and
     mean l2,rel [%] of the averaged weights, the same two of the raw weights (NaN without
-    averaging); ``selected_``: the epoch and the weights ("average" or "raw") kept.
+    averaging and once they are no longer validated); ``selected_``: the epoch and the weights ("average" or "raw") kept.
     """
 
     name = "shred"
@@ -293,6 +293,11 @@ class SHRED(Estimator):
         sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n_steps)
                  if self.lr_schedule == "cosine" else None)
         gen = torch.Generator().manual_seed(seed)
+        # the raw weights are a candidate until the average has had 5 memory lengths of
+        # 1/(1 - decay) steps: after that under 1 % of it is the start of training, and the second
+        # validation pass is not worth its time (0.6 s of the 4 s an A1 epoch takes on 2 cores)
+        raw_until = 5.0 / (1.0 - float(self.ema_decay)) if ema is not None else 0.0
+        steps = 0
         best, best_loss, best_score, bad_epochs = None, np.inf, np.inf, 0
         history = []
         t0 = time.perf_counter()
@@ -306,6 +311,7 @@ class SHRED(Estimator):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
+                steps += 1
                 if ema is not None:
                     ema.update_parameters(net)
                 if sched is not None:
@@ -317,9 +323,9 @@ class SHRED(Estimator):
                 best = copy.deepcopy(scored.state_dict())
                 self.selected_ = {"epoch": epoch, "weights": "average" if ema is not None else "raw"}
                 continue
-            # candidates: the averaged weights and, when averaging, the raw ones too (the average
-            # lags behind in a short training: a few hundred steps leave it near the early weights)
-            scores = [validate(scored)] + ([validate(net)] if ema is not None else [])
+            # candidates: the averaged weights and, early on, the raw ones too (the average lags
+            # behind in a short training: a few hundred steps leave it near the first weights)
+            scores = [validate(scored)] + ([validate(net)] if steps <= raw_until else [])
             val_loss, val_l2rel = scores[0]
             raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
             history.append((epoch, train_loss, val_loss, val_l2rel, *raw))

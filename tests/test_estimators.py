@@ -106,6 +106,16 @@ def test_selection_score_is_the_benchmark_metric():
     assert mean_l2rel(X.reshape(-1, X.shape[2]), X_hat.reshape(-1, X.shape[2])) == pytest.approx(expected, rel=1e-12)
 
 
+def test_shred_stops_validating_the_raw_weights_once_the_average_has_settled():
+    d = check_data()
+    # decay 0.5: a memory of 2 steps, so the raw weights are candidates for the first 10 steps
+    # (2 steps per epoch on this data: 303 windows in batches of 256)
+    h = SHRED(lags=4, epochs=7, patience=7, window_fraction=0.5, ema_decay=0.5, train_precision="fp32").fit(
+        d.problem, d.train, d.val, seed=0).history_
+    assert np.isfinite(h[:5, 4:]).all() and np.isnan(h[5:, 4:]).all()
+    assert np.isfinite(h[:, 2:4]).all()
+
+
 def _val_scores(est, d):
     """Validation loss (coefficient MSE) and mean l2rel of a fitted SHRED, over all windows."""
     import torch
