@@ -18,8 +18,9 @@ measurement (NaN, a PMU dropout) is replaced by the channel's last valid value i
 
 Training: Adam(W), shuffled mini-batches of windows (a seeded random ``window_fraction`` of all
 training windows is drawn anew each epoch), early stopping on the validation loss, and the
-weights of the epoch with the lowest validation l2,rel (the benchmark's metric) restored from a
-copy (not a reference to the live tensors), in bfloat16 autocast where
+weights (a moving average over the optimiser's steps, or early in training the raw ones) of the
+epoch with the lowest validation l2,rel (the benchmark's metric) restored from a copy (not a
+reference to the live tensors), in bfloat16 autocast where
 the device computes it natively (inference is float32). Deterministic on CPU for a given seed
 and thread count. Uses a GPU when one is present (``device="auto"``).
 """
@@ -152,7 +153,8 @@ class SHRED(Estimator):
 
     After ``fit``: ``history_``, one row per epoch: epoch, training loss, validation loss and
     mean l2,rel [%] of the averaged weights, the same two of the raw weights (NaN without
-    averaging and once they are no longer validated); ``selected_``: the epoch and the weights ("average" or "raw") kept.
+    averaging and once they are no longer validated); ``selected_``: the epoch and the weights
+    ("average" or "raw") kept.
     """
 
     name = "shred"
@@ -259,9 +261,9 @@ class SHRED(Estimator):
         L = self._lags
         offsets = torch.arange(L, device=dev)
 
-        # an exponential moving average of the weights over the optimiser's steps is what is
-        # validated, kept and returned: the raw weights' l2rel swings by a third from one epoch to
-        # the next at a steadily falling loss, the average's does not (docs/estimators.md)
+        # an exponential moving average of the weights over the optimiser's steps is validated
+        # (and usually kept) beside the raw weights: the raw weights' l2rel swings by a third from
+        # one epoch to the next at a steadily falling loss, the average's does not (docs/estimators.md)
         swa = torch.optim.swa_utils
         ema = (swa.AveragedModel(net, multi_avg_fn=swa.get_ema_multi_avg_fn(float(self.ema_decay)))
                if self.ema_decay else None)
