@@ -133,6 +133,12 @@ def _net_class():
     return ShallowRecurrentDecoder
 
 
+def _window_kernel(net) -> WindowKernel:
+    """A trained ShallowRecurrentDecoder frozen into the numba streaming kernel."""
+    linears = [m for m in net.decoder if isinstance(m, _torch().nn.Linear)]
+    return WindowKernel(net.lstm if net.recurrent else None, linears)
+
+
 class SHRED(Estimator):
     """SHallow REcurrent Decoder: LSTM over the last ``lags`` frames + shallow decoder to SVD coefficients.
 
@@ -291,7 +297,8 @@ class SHRED(Estimator):
 
         n_windows = n * T
         per_epoch = max(self.batch_size, int(round(self.window_fraction * n_windows)))
-        n_steps = int(self.epochs) * -(-per_epoch // self.batch_size)
+        steps_per_epoch = -(-per_epoch // self.batch_size)
+        n_steps = int(self.epochs) * steps_per_epoch
         sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n_steps)
                  if self.lr_schedule == "cosine" else None)
         gen = torch.Generator().manual_seed(seed)
@@ -299,7 +306,6 @@ class SHRED(Estimator):
         # 1/(1 - decay) steps: after that under 1 % of it is the start of training, and the second
         # validation pass is not worth its time (0.6 s of the 4 s an A1 epoch takes on 2 cores)
         raw_until = 5.0 / (1.0 - float(self.ema_decay)) if ema is not None else 0.0
-        steps = 0
         best, best_loss, best_score, bad_epochs = None, np.inf, np.inf, 0
         history = []
         t0 = time.perf_counter()
@@ -313,7 +319,6 @@ class SHRED(Estimator):
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                steps += 1
                 if ema is not None:
                     ema.update_parameters(net)
                 if sched is not None:
@@ -327,6 +332,7 @@ class SHRED(Estimator):
                 continue
             # candidates: the averaged weights and, early on, the raw ones too (the average lags
             # behind in a short training: a few hundred steps leave it near the first weights)
+            steps = (epoch + 1) * steps_per_epoch  # taken so far
             scores = [validate(scored)] + ([validate(net)] if steps <= raw_until else [])
             val_loss, val_l2rel = scores[0]
             raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
@@ -362,9 +368,7 @@ class SHRED(Estimator):
         window in 0.1 ms on a CPU core where torch's LSTM operator alone takes 0.2 ms."""
         cached = self.__dict__.get("_kernel")
         if cached is None or cached[0] is not self.net_:  # a refit (or load) made a new network
-            linears = [m for m in self.net_.decoder if isinstance(m, _torch().nn.Linear)]
-            kernel = WindowKernel(self.net_.lstm if self.recurrent else None, linears)
-            cached = self._kernel = (self.net_, kernel)
+            cached = self._kernel = (self.net_, _window_kernel(self.net_))
         return cached[1]
 
     def __getstate__(self):

@@ -175,7 +175,7 @@ def test_window_kernel_equals_the_torch_network(layers, sizes, recurrent):
     LSTM gates saturate and whose decoder ReLUs cut (weights scaled up from torch's init)."""
     import torch
 
-    from estimators.shred import _build_net
+    from estimators.shred import _build_net, _window_kernel
 
     torch.manual_seed(0)
     lags, n_in = 7, 9
@@ -183,8 +183,7 @@ def test_window_kernel_equals_the_torch_network(layers, sizes, recurrent):
     with torch.no_grad():
         for w in net.parameters():
             w.mul_(3.0)
-    kernel = window_kernel.WindowKernel(net.lstm if recurrent else None,
-                                        [m for m in net.decoder if isinstance(m, torch.nn.Linear)])
+    kernel = _window_kernel(net)
     rng = np.random.default_rng(0)
     for _ in range(5):
         window = (2.0 * rng.standard_normal((lags if recurrent else 1, n_in))).astype(np.float32)
