@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import numbers
 import time
 from pathlib import Path
 
@@ -221,7 +222,9 @@ class SHRED(Estimator):
             raise ValueError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
         if self.train_precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"train_precision must be 'auto', 'fp32' or 'bf16', not {self.train_precision!r}")
-        if not (isinstance(self.ema_decay, (int, float)) and 0 <= self.ema_decay < 1):
+        # any real number (a numpy float32 from a sweep too), but not a bool or a string
+        if not (isinstance(self.ema_decay, numbers.Real) and not isinstance(self.ema_decay, bool)
+                and 0 <= self.ema_decay < 1):
             raise ValueError(f"ema_decay must be a number in [0, 1) (0: no averaging), not {self.ema_decay!r}")
         if self.select_on not in ("l2rel", "loss"):
             raise ValueError(f"select_on must be 'l2rel' or 'loss', not {self.select_on!r}")

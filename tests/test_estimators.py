@@ -87,7 +87,8 @@ def test_shred_training_options_take_effect_and_are_seeded():
 
 
 @pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16"), dict(select_on="mse"),
-                                 dict(ema_decay=1.0), dict(ema_decay="0.99")])
+                                 dict(ema_decay=1.0), dict(ema_decay="0.99"),
+                                 dict(ema_decay=True)])
 def test_shred_rejects_unknown_training_options(bad):
     d = check_data()
     key = next(iter(bad))
@@ -109,8 +110,10 @@ def test_selection_score_is_the_benchmark_metric():
 def test_shred_stops_validating_the_raw_weights_once_the_average_has_settled():
     d = check_data()
     # decay 0.5: a memory of 2 steps, so the raw weights are candidates for the first 10 steps
-    # (2 steps per epoch on this data: 303 windows in batches of 256)
-    h = SHRED(lags=4, epochs=7, patience=7, window_fraction=0.5, ema_decay=0.5, train_precision="fp32").fit(
+    # (2 steps per epoch on this data: 303 windows in batches of 256); given as numpy float32, as
+    # a sweep over np.linspace or a loaded array would give it
+    h = SHRED(lags=4, epochs=7, patience=7, window_fraction=0.5, ema_decay=np.float32(0.5),
+              train_precision="fp32").fit(
         d.problem, d.train, d.val, seed=0).history_
     assert np.isfinite(h[:5, 4:]).all() and np.isnan(h[5:, 4:]).all()
     assert np.isfinite(h[:, 2:4]).all()
