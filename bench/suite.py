@@ -237,15 +237,18 @@ def load_suite(spec: str) -> Suite:
     for me in sweep["model_error"]:
         if not 0 <= me < 1:
             _fail(path, "sweep.model_error", f"model error {me} must lie in [0, 1)")
-    _check_layouts(path, sweep["layout"], specs)
-    return Suite(data.get("name", path.stem), path, data.get("description", ""), ds, ev, specs, sweep)
-
-
-def _check_layouts(path, layouts, specs):
     from grid_models.io import load_case
-    from grid_models.layouts import resolve_layout
 
     case = load_case("ieee39")
+    _check_layouts(path, sweep["layout"], specs, case)
+    suite = Suite(data.get("name", path.stem), path, data.get("description", ""), ds, ev, specs, sweep)
+    _check_estimator_params(path, suite, known, case)
+    return suite
+
+
+def _check_layouts(path, layouts, specs, case):
+    from grid_models.layouts import resolve_layout
+
     for i, lay in enumerate(layouts):
         try:
             resolve_layout(lay, case)
@@ -257,3 +260,50 @@ def _check_layouts(path, layouts, specs):
                 resolve_layout(lay, case)
             except DsebenchError as exc:
                 _fail(path, f"estimators[{i}].layouts", str(exc))
+
+
+def _check_params_table(path, where, name, params, known):
+    """Every key of an estimator's ``params`` table is one of its hyperparameters."""
+    from estimators.registry import get_estimator_class
+
+    if name not in known:
+        _fail(path, f"{where}.name", f"unknown estimator {name!r} (known: {', '.join(sorted(known))})")
+    if not isinstance(params, dict):
+        _fail(path, f"{where}.params", "must be a table")
+    allowed = get_estimator_class(name)._param_names()
+    for k in params:
+        if k not in allowed:
+            _fail(path, f"{where}.params.{k}", f"{name} has no hyperparameter {k!r} (it has: {', '.join(allowed)})")
+
+
+def _check_estimator_params(path, suite, known, case):
+    """Build each estimator as its first cell will and check its hyperparameters, so that a wrong
+    name or value fails now, naming the key, and not in every cell once the dataset is built."""
+    from estimators.base import InvalidParameter
+
+    from .runner import build_estimator
+
+    for i, spec in enumerate(suite.estimators):  # the tables first: expanding cells reads them
+        where = f"estimators[{i}]"
+        params = dict(spec.params)
+        if spec.name == "ensemble":
+            members = params.pop("members", None)
+            if not isinstance(members, list) or not members:
+                _fail(path, f"{where}.params.members", "must be a non-empty array of tables {name, params}")
+            for j, m in enumerate(members):
+                _check_keys(path, f"{where}.params.members[{j}]", m, {"name", "params"})
+                if "name" not in m:
+                    _fail(path, f"{where}.params.members[{j}].name", "missing")
+                _check_params_table(path, f"{where}.params.members[{j}]", m["name"], m.get("params", {}), known)
+        _check_params_table(path, where, spec.name, params, known)
+    cells = suite.cells()
+    for i, spec in enumerate(suite.estimators):
+        cell = next((c for c in cells if c.estimator is spec), None)
+        if cell is None:
+            continue
+        try:
+            build_estimator(cell, case).check_params()
+        except InvalidParameter as exc:  # a single member table serves all members: its copies fail at [0]
+            _fail(path, f"estimators[{i}].params.{exc.param}", str(exc))
+        except (ValueError, TypeError, DsebenchError) as exc:
+            _fail(path, f"estimators[{i}].params", str(exc))

@@ -23,6 +23,7 @@ from __future__ import annotations
 import abc
 import inspect
 import json
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -37,6 +38,34 @@ GRID_MODEL = "grid_model"
 
 class NotFittedError(DsebenchError):
     """``step``/``estimate``/``save`` called before ``fit``."""
+
+
+def in_range(value, low=None, high=None, *, integer=False, low_open=False, high_open=False) -> bool:
+    """Whether ``value`` is a real number (an integer if ``integer``; never a bool or a string)
+    within [low, high], the ends open where asked; None leaves that side unbounded."""
+    kind = numbers.Integral if integer else numbers.Real
+    if not isinstance(value, kind) or isinstance(value, bool) or value != value:  # value != value: NaN
+        return False
+    if low is not None and (value <= low if low_open else value < low):
+        return False
+    return not (high is not None and (value >= high if high_open else value > high))
+
+
+class InvalidParameter(ValueError):
+    """A hyperparameter has an invalid value; ``param`` names it (a dotted path inside members)."""
+
+    def __init__(self, param: str, message: str):
+        super().__init__(message)
+        self.param = param
+
+
+def check_rules(est, rules) -> None:
+    """Raise :class:`InvalidParameter` ("<name> must be <what>, not <value>") for the first of
+    ``rules``, (name, ok, what) triples, whose ``ok`` is false: the helper of
+    :meth:`Estimator.check_params`."""
+    for name, ok, what in rules:
+        if not ok:
+            raise InvalidParameter(name, f"{type(est).__name__}: {name} must be {what}, not {getattr(est, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -155,6 +184,17 @@ class Estimator(abc.ABC):
         args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
         return f"{type(self).__name__}({args})"
 
+    def check_params(self) -> None:
+        """Raise ``ValueError`` (best :class:`InvalidParameter`, via :func:`check_rules`) naming the
+        hyperparameter if one has an invalid value.
+
+        ``fit`` calls it before computing anything, and the harness calls it when a suite is
+        loaded, so that a wrong value in a suite file fails at once, with the file and key, instead
+        of in every cell after the dataset is built. Override it in a subclass whose
+        hyperparameters can be wrong; it must be cheap and must not change the estimator. The
+        default checks nothing.
+        """
+
     # ---- what a cell may ask of it -----------------------------------------------------------
     def skip_reason(self, problem: Problem) -> str | None:
         """Why this estimator cannot run on ``problem`` (None if it can). Override to declare limits."""
@@ -166,6 +206,7 @@ class Estimator(abc.ABC):
     def fit(self, problem: Problem, train: Trajectories | None = None, val: Trajectories | None = None, *,
             seed: int = 0) -> "Estimator":
         """Learn from ``train`` (and ``val`` for early stopping) and/or ``problem.grid``; return self."""
+        self.check_params()
         if TRAINING_DATA in self.needs and train is None:
             raise DsebenchError(f"{self.name} needs training data")
         if GRID_MODEL in self.needs and problem.grid is None:

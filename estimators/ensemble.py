@@ -6,7 +6,7 @@ import numpy as np
 
 from grid_models.errors import DsebenchError
 
-from .base import Estimator
+from .base import Estimator, InvalidParameter
 
 
 class Ensemble(Estimator):
@@ -46,9 +46,23 @@ class Ensemble(Estimator):
             raise DsebenchError(f"ensemble: {len(self.layouts)} layouts for {len(self.members)} members")
         return [tuple(int(b) for b in lay) for lay in self.layouts]
 
+    def check_params(self):
+        if not isinstance(self.members, (list, tuple)) or not self.members:
+            raise InvalidParameter("members", f"Ensemble: members must be a non-empty list of estimators, "
+                                              f"not {self.members!r}")
+        for i, m in enumerate(self.members):
+            if not isinstance(m, Estimator):
+                raise InvalidParameter(f"members[{i}]", f"Ensemble: members[{i}] must be an Estimator, not {m!r}")
+            try:
+                m.check_params()
+            except ValueError as exc:
+                inner = f".params.{exc.param}" if isinstance(exc, InvalidParameter) else ""
+                raise InvalidParameter(f"members[{i}]{inner}", f"Ensemble: members[{i}]: {exc}") from None
+        if self.layouts is not None and len(self.layouts) != len(self.members):
+            raise InvalidParameter("layouts", f"Ensemble: layouts gives {len(self.layouts)} bus lists for "
+                                              f"{len(self.members)} members")
+
     def _fit(self, problem, train, val, seed):
-        if not self.members:
-            raise DsebenchError("ensemble: no members")
         self.fitted_members_, self.channel_index_ = [], []
         for i, (m, lay) in enumerate(zip(self.members, self._layouts(problem))):
             sub = problem.sub_problem(lay)

@@ -55,7 +55,7 @@ from scipy.stats import chi2
 
 from grid_models.dynamics import GridModel, Topology
 
-from .base import GRID_MODEL, Estimator
+from .base import GRID_MODEL, Estimator, check_rules, in_range
 from .kalman_core import (BatchUKF, CovarianceError, ekf_predict, ekf_update, make_ekf, make_points, nis,
                           repair_covariance)
 from .observability import analyse, perturbed_model
@@ -279,6 +279,19 @@ class _KalmanBase(Estimator):
         self.substeps = substeps
         self.q_scale = q_scale
         self.pmu_tf = pmu_tf
+
+    def _rules(self):
+        return [
+            ("model_error", in_range(self.model_error, 0, 1, high_open=True), "a number in [0, 1)"),
+            ("model_seed", in_range(self.model_seed, 0, integer=True), "an integer >= 0"),
+            ("topology_known", isinstance(self.topology_known, (bool, np.bool_)), "true or false"),
+            ("substeps", in_range(self.substeps, 1, integer=True), "an integer >= 1"),
+            ("q_scale", in_range(self.q_scale, 0, low_open=True), "a number > 0"),
+            ("pmu_tf", in_range(self.pmu_tf, 0, low_open=True), "a time constant > 0 [s]"),
+        ]
+
+    def check_params(self):
+        check_rules(self, self._rules())
 
     # ---- fitting: the filter's own model, R, Q, P0, observability -------------------------------------
     def _fit(self, problem, train, val, seed):
@@ -551,6 +564,13 @@ class UKF(_KalmanBase):
         self.alpha = alpha
         self.beta = beta
         self.kappa = kappa
+
+    def _rules(self):
+        return super()._rules() + [
+            ("alpha", in_range(self.alpha, 0, 1, low_open=True), "a number in (0, 1]"),
+            ("beta", in_range(self.beta, 0), "a number >= 0"),
+            ("kappa", in_range(self.kappa), "a number"),
+        ]
 
     def _new_filter(self, proc):
         m = 3 * len(proc.cols)

@@ -29,13 +29,12 @@ from __future__ import annotations
 
 import copy
 import functools
-import numbers
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .base import TRAINING_DATA, Estimator
+from .base import TRAINING_DATA, Estimator, check_rules, in_range
 from .window_kernel import WindowKernel
 
 _TORCH = None
@@ -216,18 +215,35 @@ class SHRED(Estimator):
         Xs = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_std_
         return (Xs @ self.basis_).astype(np.float32)  # (n, T, r)
 
+    def check_params(self):
+        sizes = self.decoder_sizes
+        check_rules(self, [
+            ("lags", in_range(self.lags, 1, integer=True), "an integer >= 1"),
+            ("hidden_size", in_range(self.hidden_size, 1, integer=True), "an integer >= 1"),
+            ("num_layers", in_range(self.num_layers, 1, integer=True), "an integer >= 1"),
+            ("decoder_sizes", isinstance(sizes, (list, tuple)) and all(in_range(v, 1, integer=True) for v in sizes),
+             "a list of layer widths (integers >= 1)"),
+            ("dropout", in_range(self.dropout, 0, 1, high_open=True), "a number in [0, 1)"),
+            ("energy", in_range(self.energy, 0, 1, low_open=True), "a number in (0, 1]"),
+            ("epochs", in_range(self.epochs, 1, integer=True), "an integer >= 1"),
+            ("patience", in_range(self.patience, 1, integer=True), "an integer >= 1"),
+            ("batch_size", in_range(self.batch_size, 1, integer=True), "an integer >= 1"),
+            ("lr", in_range(self.lr, 0, low_open=True), "a number > 0"),
+            ("weight_decay", in_range(self.weight_decay, 0), "a number >= 0"),
+            ("window_fraction", in_range(self.window_fraction, 0, 1, low_open=True), "a number in (0, 1]"),
+            ("val_windows", in_range(self.val_windows, 0, integer=True), "an integer >= 0 (0: all)"),
+            ("lr_schedule", self.lr_schedule in ("constant", "cosine"), "'constant' or 'cosine'"),
+            ("train_precision", self.train_precision in ("auto", "fp32", "bf16"), "'auto', 'fp32' or 'bf16'"),
+            ("ema_decay", in_range(self.ema_decay, 0, 1, high_open=True), "a number in [0, 1) (0: no averaging)"),
+            ("select_on", self.select_on in ("l2rel", "loss"), "'l2rel' or 'loss'"),
+            ("device", isinstance(self.device, str) and (self.device in ("auto", "cpu", "cuda")
+                                                         or self.device.startswith("cuda:")),
+             "'auto', 'cpu', 'cuda' or 'cuda:N'"),
+            ("threads", self.threads is None or in_range(self.threads, 1, integer=True), "None or an integer >= 1"),
+        ])
+
     def _fit(self, problem, train, val, seed):
         torch = _torch()
-        if self.lr_schedule not in ("constant", "cosine"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'cosine', not {self.lr_schedule!r}")
-        if self.train_precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"train_precision must be 'auto', 'fp32' or 'bf16', not {self.train_precision!r}")
-        # any real number (a numpy float32 from a sweep too), but not a bool or a string
-        if not (isinstance(self.ema_decay, numbers.Real) and not isinstance(self.ema_decay, bool)
-                and 0 <= self.ema_decay < 1):
-            raise ValueError(f"ema_decay must be a number in [0, 1) (0: no averaging), not {self.ema_decay!r}")
-        if self.select_on not in ("l2rel", "loss"):
-            raise ValueError(f"select_on must be 'l2rel' or 'loss', not {self.select_on!r}")
         if self.threads:
             torch.set_num_threads(int(self.threads))
         torch.manual_seed(seed)

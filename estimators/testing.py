@@ -85,6 +85,17 @@ def check_init_stores_only(est: Estimator, data: CheckData):
     assert not est.is_fitted()
 
 
+def check_params_pure(est, data):
+    """check_params accepts the estimator's own hyperparameters and changes nothing: the harness
+    calls it on unfitted estimators when it loads a suite."""
+    e = est.clone()
+    before = repr(e.get_params())
+    e.check_params()
+    assert repr(e.get_params()) == before, "check_params changed the hyperparameters"
+    extra = sorted(set(vars(e)) - set(type(e)._param_names()))
+    assert not extra and not e.is_fitted(), f"check_params set attributes: {extra}"
+
+
 def check_fit_returns_self(est, data):
     e = est.clone()
     out = e.fit(data.problem, data.train, data.val, seed=0)
@@ -198,6 +209,7 @@ def check_save_load_round_trip(est, data):
 
 CHECKS = (
     check_init_stores_only,
+    check_params_pure,
     check_fit_returns_self,
     check_not_fitted_error,
     check_output_shape_dtype_finite,

@@ -65,6 +65,24 @@ def test_shipped_suites_load():
     ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nnoise=['x']\n", "key 'sweep.noise'"),
     ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\ndropout=[1.5]\n", "key 'sweep.dropout'"),
     ("[dataset\n", "not valid TOML"),
+    # estimator hyperparameters: checked when the suite loads, not in every cell after the dataset
+    ("[dataset]\n[[estimators]]\nname='sdn'\nparams={epoch=3}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.epoch': sdn has no hyperparameter 'epoch'"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\nparams={lr_schedule='linear'}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.lr_schedule': SDN: lr_schedule must be 'constant' or 'cosine', not 'linear'"),
+    ("[dataset]\n[[estimators]]\nname='shred'\nparams={epochs=4.5}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.epochs': SHRED: epochs must be an integer >= 1, not 4.5"),
+    ("[dataset]\n[[estimators]]\nname='ukf'\nparams={alpha=0}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.alpha': UKF: alpha must be a number in (0, 1]"),
+    ("[dataset]\n[[estimators]]\nname='ensemble'\nlayouts=['B1','B2']\nparams={members=[{name='sdn', "
+     "params={dropout=1.0}}]}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.members[0].params.dropout': Ensemble: members[0]: SDN: dropout must be"),
+    ("[dataset]\n[[estimators]]\nname='ensemble'\nparams={members=[{name='sdn', params={bogus=1}}]}\n"
+     "[sweep]\nlayout=['A8']\n", "key 'estimators[0].params.members[0].params.bogus': sdn has no hyperparameter"),
+    ("[dataset]\n[[estimators]]\nname='ensemble'\nparams={members=[{params={}}]}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.members[0].name': missing"),
+    ("[dataset]\n[[estimators]]\nname='ensemble'\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.members': must be a non-empty array"),
 ])
 def test_suite_errors_name_the_key(tmp_path, text, message):
     p = tmp_path / "bad.toml"
@@ -83,8 +101,24 @@ def test_cells_collapse_unused_axes(tmp_path):
     assert len(keys) == len(cells)
 
 
+def _break_fit(monkeypatch, label):
+    """Cells of the estimator ``label`` fail in fit (valid hyperparameters, a failure at run time)."""
+    real = runner.build_estimator
+
+    def build(cell, case):
+        est = real(cell, case)
+        if cell.estimator.label == label:
+            def fail(*args):
+                raise RuntimeError("bogus: this fit fails on purpose")
+            est._fit = fail
+        return est
+
+    monkeypatch.setattr(runner, "build_estimator", build)
+
+
 def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
-    suite = _suite(tmp_path, extra='[[estimators]]\nname = "sdn"\nlabel = "broken"\nparams = { bogus = 1 }\n')
+    suite = _suite(tmp_path, extra='[[estimators]]\nname = "sdn"\nlabel = "broken"\nparams = { epochs = 1 }\n')
+    _break_fit(monkeypatch, "broken")
     out, lb = tmp_path / "res", tmp_path / "lb"
     real = runner.run_cell
     calls = []
@@ -136,17 +170,28 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert f"`dsebench report {out}" in again
 
 
-def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, capsys):
+def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, monkeypatch, capsys):
     suite = tmp_path / "bad.toml"
     suite.write_text(TINY.split("[[estimators]]")[0]
-                     + '[[estimators]]\nname = "sdn"\nparams = { epochs = 1, lr_schedule = "linear" }\n'
+                     + '[[estimators]]\nname = "sdn"\nparams = { epochs = 1 }\n'
                      + '[sweep]\nlayout = ["A8"]\n')
+    _break_fit(monkeypatch, "sdn")
     out, lb = tmp_path / "out", tmp_path / "lb"
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--json"]) == 2
     err = capsys.readouterr().err
-    assert "none of the 1 cells succeeded" in err and "lr_schedule must be" in err and "Traceback" not in err
+    assert "none of the 1 cells succeeded" in err and "fails on purpose" in err and "Traceback" not in err
     assert read_results(out)["status"].tolist() == ["error"]  # the cell's record is kept
     assert not (lb / "bad.md").exists()
+
+
+def test_a_wrong_hyperparameter_stops_the_run_before_any_cell(tmp_path, monkeypatch, capsys):
+    suite = _suite(tmp_path, extra='[[estimators]]\nname = "shred"\nparams = { lr_schedule = "linear" }\n')
+    monkeypatch.setattr(runner, "run_cell", lambda *a: pytest.fail("no cell may run"))
+    out = tmp_path / "out"
+    assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert f"{suite}: key 'estimators[2].params.lr_schedule': SHRED: lr_schedule must be" in err
+    assert "Traceback" not in err and not out.exists()
 
 
 def test_only_selects_cells(tmp_path):

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from estimators import registry, window_kernel
-from estimators.base import Estimator, NotFittedError
+from estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
 from estimators.ensemble import Ensemble
+from estimators.kalman import EKF, UKF
 from estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, svd_rank
 from estimators.testing import check_data, check_estimator, parametrize_with_checks
 
@@ -94,6 +95,24 @@ def test_shred_rejects_unknown_training_options(bad):
     key = next(iter(bad))
     with pytest.raises(ValueError, match=key):
         SHRED(**FAST, **bad).fit(d.problem, d.train, d.val)
+
+
+def test_in_range_refuses_bools_strings_and_nan():
+    assert in_range(0.5, 0, 1) and in_range(np.float32(0.5), 0, 1) and in_range(np.int64(3), 1, integer=True)
+    assert not in_range(True, 0, 1) and not in_range("0.5", 0, 1) and not in_range(float("nan"))
+    assert not in_range(0, 0, 1, low_open=True) and not in_range(1, 0, 1, high_open=True) and in_range(1, 0, 1)
+    assert not in_range(2.0, 1, integer=True)
+
+
+@pytest.mark.parametrize("est, param", [
+    (EKF(substeps=0), "substeps"), (UKF(alpha=2.0), "alpha"), (EKF(topology_known="yes"), "topology_known"),
+    (Ensemble(members=[]), "members"), (Ensemble(members=[SDN(lr=-1.0)]), "members[0].params.lr"),
+    (Ensemble(members=[SDN(), SDN()], layouts=[[16]]), "layouts"),
+])
+def test_check_params_names_the_hyperparameter(est, param):
+    with pytest.raises(InvalidParameter) as info:
+        est.check_params()
+    assert info.value.param == param
 
 
 def test_selection_score_is_the_benchmark_metric():
