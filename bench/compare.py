@@ -46,6 +46,23 @@ def parse_rules(text: str | None) -> list[tuple[str, float, bool]]:
     return rules
 
 
+def relative_change(a: float, b: float) -> float:
+    """(b - a) / |a| in percent; from a = 0: 0 if b is 0 too, else +-inf with the sign of b."""
+    if a:
+        return (b - a) / abs(a) * 100
+    return 0.0 if b == a else float(np.copysign(np.inf, b - a))
+
+
+def _point(idx) -> str:
+    """A cell's sweep point in words: the noise, and the other axes where they are not the default."""
+    _, _, noise, dropout, model_error, topology_known, seed = idx
+    parts = [f"α={noise:g}"]
+    parts += [f"dropout {dropout:g}"] if dropout else []
+    parts += [f"model error {model_error:g}"] if model_error else []
+    parts += [] if topology_known else ["topology unknown"]
+    return ", ".join(parts + [f"seed {seed}"])
+
+
 def compare(old: pd.DataFrame, new: pd.DataFrame, rules) -> tuple[str, list[str]]:
     """A markdown table of the changes and the list of violated rules (empty: no regression)."""
     metrics = [r[0] for r in rules] or ["l2rel"]
@@ -58,22 +75,21 @@ def compare(old: pd.DataFrame, new: pd.DataFrame, rules) -> tuple[str, list[str]
     common = o.index.intersection(n.index)
     rows, violations = [], []
     for idx in common:
-        row = list(idx[:2]) + [f"α={idx[2]:g}" + (f", seed {idx[6]}" if idx[6] else "")]
+        row = [idx[0], idx[1], _point(idx)]
         for m in metrics:
             a, b = float(o.loc[idx, m]), float(n.loc[idx, m])
-            rel = (b - a) / abs(a) * 100 if a else np.inf if b != a else 0.0
-            row += [f"{a:.4g}", f"{b:.4g}", f"{rel:+.1f} %"]
+            row += [f"{a:.4g}", f"{b:.4g}", f"{relative_change(a, b):+.1f} %"]
         rows.append(row)
     for metric, thr, relative in rules:
         for idx in common:
             a, b = float(o.loc[idx, metric]), float(n.loc[idx, metric])
-            change = ((b - a) / abs(a) * 100 if a else (np.inf if b > a else 0.0)) if relative else b - a
+            change = relative_change(a, b) if relative else b - a
             if change > thr:
-                violations.append(f"{metric} of {idx[0]} on {idx[1]} (α={idx[2]:g}, seed {idx[6]}) rose by "
+                violations.append(f"{metric} of {idx[0]} on {idx[1]} ({_point(idx)}) rose by "
                                   f"{change:.2f}{' %' if relative else ''} ({a:.4g} -> {b:.4g}), above +{thr:g}"
                                   f"{' %' if relative else ''}")
     missing = o.index.difference(n.index)
     for idx in missing:
-        violations.append(f"cell {idx[0]} on {idx[1]} (α={idx[2]:g}, seed {idx[6]}) is missing or failed in NEW")
+        violations.append(f"cell {idx[0]} on {idx[1]} ({_point(idx)}) is missing or failed in NEW")
     headers = ["estimator", "layout", "point"] + [h for m in metrics for h in (f"{m} old", f"{m} new", "change")]
     return tabulate(rows, headers=headers, tablefmt="github"), violations if rules else []

@@ -8,7 +8,7 @@ import pytest
 
 import bench.runner as runner
 from bench.cli import main
-from bench.compare import compare, parse_rules, read_results
+from bench.compare import compare, parse_rules, read_results, relative_change
 from bench.suite import SuiteError, load_suite, shipped_suites
 
 TINY = """
@@ -231,3 +231,16 @@ def test_compare_gates_on_regressions(tmp_path):
     assert main(["compare", str(tmp_path / "old.csv"), str(tmp_path / "new.csv"), "--fail-on", "l2rel:+20%"]) == 0
     with pytest.raises(Exception, match="METRIC:"):
         parse_rules("l2rel>5")
+
+
+def test_compare_names_the_sweep_point_and_handles_a_zero_baseline():
+    ident = {"estimator": ["EKF", "EKF"], "layout": ["A5", "A5"], "noise": [0.0, 0.0], "dropout": [0.0, 0.1],
+             "model_error": [0.05, 0.05], "topology_known": [False, True], "seed": [0, 1], "status": ["ok", "ok"]}
+    old = pd.DataFrame({**ident, "diverged": [0.0, 2.0]})
+    new = pd.DataFrame({**ident, "diverged": [1.0, 2.0]})
+    table, bad = compare(old, new, parse_rules("diverged:+10%"))
+    assert bad == ["diverged of EKF on A5 (α=0, model error 0.05, topology unknown, seed 0) rose by inf % "
+                   "(0 -> 1), above +10 %"]
+    assert "α=0, dropout 0.1, model error 0.05, seed 1" in table and "+inf %" in table
+    assert relative_change(0.0, 0.0) == 0.0 and relative_change(0.0, -1.0) == -float("inf")
+    assert relative_change(2.0, 1.0) == -50.0
