@@ -11,8 +11,19 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from grid_models.atomic import atomic_write  # noqa: E402
+
 from .leaderboard import _layout_order  # noqa: E402
 from .metrics import CLASSES  # noqa: E402
+
+
+def _save(fig, path: Path, dpi: int) -> Path:
+    """Write the figure as a PNG in one piece (a stopped run leaves the old plot, not half a new one)."""
+    try:
+        atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format="png"))
+    finally:
+        plt.close(fig)
+    return path
 
 
 def heatmap(df: pd.DataFrame, path: Path) -> Path | None:
@@ -40,9 +51,7 @@ def heatmap(df: pd.DataFrame, path: Path) -> Path | None:
         fig.colorbar(im, ax=ax, fraction=0.046)
     fig.suptitle("ℓ2,rel [%] per variable class and PMU layout")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
@@ -60,9 +69,7 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Path, t=None) -> Path | None:
@@ -102,6 +109,4 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     fig.suptitle(f"Reconstruction of one test fault, layout {layout}"
                  + (f" (ensembles on {', '.join(unions)})" if unions else ""))
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=90)
