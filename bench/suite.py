@@ -206,11 +206,8 @@ def load_suite(spec: str) -> Suite:
         _check_keys(path, where, e, ESTIMATOR_KEYS)
         if "name" not in e:
             _fail(path, f"{where}.name", "missing")
-        if e["name"] not in known:
-            _fail(path, f"{where}.name", f"unknown estimator {e['name']!r} (known: {', '.join(sorted(known))})")
         params = e.get("params", {})
-        if not isinstance(params, dict):
-            _fail(path, f"{where}.params", "must be a table")
+        _check_params_table(path, where, e["name"], params, known)
         layouts = e.get("layouts")
         if layouts is not None:
             layouts = tuple(_list_of(path, f"{where}.layouts", layouts, str))
@@ -242,7 +239,7 @@ def load_suite(spec: str) -> Suite:
     case = load_case("ieee39")
     _check_layouts(path, sweep["layout"], specs, case)
     suite = Suite(data.get("name", path.stem), path, data.get("description", ""), ds, ev, specs, sweep)
-    _check_estimator_params(path, suite, known, case)
+    _check_estimator_params(path, suite, case)
     return suite
 
 
@@ -263,7 +260,8 @@ def _check_layouts(path, layouts, specs, case):
 
 
 def _check_params_table(path, where, name, params, known):
-    """Every key of an estimator's ``params`` table is one of its hyperparameters."""
+    """The estimator is known and every key of its ``params`` table is one of its
+    hyperparameters; an ensemble's member tables likewise."""
     from estimators.registry import get_estimator_class
 
     if name not in known:
@@ -274,28 +272,25 @@ def _check_params_table(path, where, name, params, known):
     for k in params:
         if k not in allowed:
             _fail(path, f"{where}.params.{k}", f"{name} has no hyperparameter {k!r} (it has: {', '.join(allowed)})")
+    if name == "ensemble":
+        members = params.get("members")
+        if not isinstance(members, list) or not members:
+            _fail(path, f"{where}.params.members", "must be a non-empty array of tables {name, params}")
+        for j, m in enumerate(members):
+            member = f"{where}.params.members[{j}]"
+            _check_keys(path, member, m, {"name", "params"})
+            if "name" not in m:
+                _fail(path, f"{member}.name", "missing")
+            _check_params_table(path, member, m["name"], m.get("params", {}), known)
 
 
-def _check_estimator_params(path, suite, known, case):
-    """Build each estimator as its first cell will and check its hyperparameters, so that a wrong
-    name or value fails now, naming the key, and not in every cell once the dataset is built."""
+def _check_estimator_params(path, suite, case):
+    """Build each estimator as its first cell will and check its hyperparameters' values, so that
+    a wrong value fails now, naming the key, and not in every cell once the dataset is built."""
     from estimators.base import InvalidParameter
 
     from .runner import build_estimator
 
-    for i, spec in enumerate(suite.estimators):  # the tables first: expanding cells reads them
-        where = f"estimators[{i}]"
-        params = dict(spec.params)
-        if spec.name == "ensemble":
-            members = params.pop("members", None)
-            if not isinstance(members, list) or not members:
-                _fail(path, f"{where}.params.members", "must be a non-empty array of tables {name, params}")
-            for j, m in enumerate(members):
-                _check_keys(path, f"{where}.params.members[{j}]", m, {"name", "params"})
-                if "name" not in m:
-                    _fail(path, f"{where}.params.members[{j}].name", "missing")
-                _check_params_table(path, f"{where}.params.members[{j}]", m["name"], m.get("params", {}), known)
-        _check_params_table(path, where, spec.name, params, known)
     cells = suite.cells()
     for i, spec in enumerate(suite.estimators):
         cell = next((c for c in cells if c.estimator is spec), None)
