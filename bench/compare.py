@@ -11,7 +11,7 @@ from tabulate import tabulate
 
 from grid_models.errors import DsebenchError
 
-IDENTITY = ["estimator", "layout", "noise", "dropout", "model_error", "topology_known", "seed"]
+IDENTITY = ["estimator", "layout", "noise", "noise_model", "dropout", "mismatch", "events", "seed"]
 RULE = re.compile(r"^\s*([A-Za-z0-9_]+)\s*:\s*\+\s*([0-9.]+)\s*(%?)\s*$")
 
 
@@ -55,11 +55,12 @@ def relative_change(a: float, b: float) -> float:
 
 def _point(idx) -> str:
     """A cell's sweep point in words: the noise, and the other axes where they are not the default."""
-    _, _, noise, dropout, model_error, topology_known, seed = idx
-    parts = [f"α={noise:g}"]
+    _, _, noise, noise_model, dropout, mismatch, events, seed = idx
+    parts = [noise_model] if noise_model else []
+    parts += [f"α={noise:g}"] if noise or not noise_model else []
     parts += [f"dropout {dropout:g}"] if dropout else []
-    parts += [f"model error {model_error:g}"] if model_error else []
-    parts += [] if topology_known else ["topology unknown"]
+    parts += [f"mismatch {mismatch:g}"] if mismatch else []
+    parts += [f"events {events}"] if events != "oracle" else []
     return ", ".join(parts + [f"seed {seed}"])
 
 
@@ -70,6 +71,9 @@ def compare(old: pd.DataFrame, new: pd.DataFrame, rules) -> tuple[str, list[str]
         for name, df in (("OLD", old), ("NEW", new)):
             if m not in df.columns:
                 raise DsebenchError(f"metric {m!r} is not a column of the {name} results")
+    from .leaderboard import normalise
+
+    old, new = normalise(old), normalise(new)
     o = old[old["status"] == "ok"].set_index(IDENTITY)
     n = new[new["status"] == "ok"].set_index(IDENTITY)
     common = o.index.intersection(n.index)

@@ -1,8 +1,14 @@
-"""Where a result came from: commit, dirty flag, package versions, CPU/GPU, threads."""
+"""Where a result came from: commit, dirty flag, package versions, CPU/GPU, threads.
+
+``code_version()`` is what keys cached cells: the package version and a hash of the source
+that cells run (``source_files()``), not the commit, so a commit that changes only docs,
+tests, suites or leaderboards keeps every finished cell.
+"""
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import platform
 import subprocess
@@ -11,6 +17,13 @@ from pathlib import Path
 
 PACKAGES = ("dsebench", "numpy", "scipy", "pandas", "torch", "filterpy", "tabulate")
 ROOT = Path(__file__).resolve().parents[1]
+
+# What cells run: the Python source of the three packages, and the case data the grid is built
+# from. Not bench/perf/ (benchmarks, which no cell runs), not the suites (a cell hashes its own
+# parameters), not docs, tests or leaderboards.
+SOURCE_PACKAGES = ("grid_models", "estimators", "bench")
+SOURCE_EXCLUDE = ("bench/perf",)
+CASE_DATA = "grid_models/cases"
 
 
 def _git(*args) -> str | None:
@@ -58,7 +71,46 @@ def environment() -> dict:
             **{f"version_{k}": v for k, v in versions.items()}}
 
 
+def _excluded(rel: str) -> bool:
+    parts = rel.split("/")
+    return "__pycache__" in parts or any(p.startswith(".") for p in parts) or any(rel == e or rel.startswith(e + "/") for e in SOURCE_EXCLUDE)
+
+
+def source_files(root: Path | str | None = None) -> list[str]:
+    """The files ``source_hash`` covers, as sorted POSIX paths relative to ``root`` (default: the
+    repository the packages live in): every ``*.py`` of grid_models/, estimators/ and bench/
+    except bench/perf/, and every file under grid_models/cases/; ``__pycache__`` and hidden
+    files (editor droppings) are skipped."""
+    root = Path(root) if root is not None else ROOT
+    found = set()
+    for pkg in SOURCE_PACKAGES:
+        for f in (root / pkg).rglob("*.py"):
+            found.add(f)
+    cases = root / CASE_DATA
+    if cases.is_dir():
+        found.update(f for f in cases.rglob("*"))
+    rels = (f.relative_to(root).as_posix() for f in found if f.is_file())
+    return sorted(r for r in rels if not _excluded(r))
+
+
+def source_hash(root: Path | str | None = None) -> str:
+    """sha256 (hex) over the relative path and the bytes of every file of ``source_files(root)``."""
+    root = Path(root) if root is not None else ROOT
+    h = hashlib.sha256()
+    for rel in source_files(root):
+        data = (root / rel).read_bytes()
+        name = rel.encode("utf-8")
+        # length-prefixed, so no two different file sets give the same byte stream
+        h.update(len(name).to_bytes(8, "little") + name + len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """What invalidates cached cells: the package version and the commit."""
-    env = environment()
-    return f"{env['version_dsebench']}+{env['commit'][:12]}"
+    """What invalidates cached cells: the package version and a hash of the source cells run."""
+    try:
+        pkg = version("dsebench")
+    except PackageNotFoundError:
+        pkg = "unknown"
+    return f"{pkg}+src.{source_hash()[:16]}"

@@ -12,6 +12,12 @@ For a variable j over all test samples (every scenario and time step):
 Class means (V, f, theta, omega, delta, psi1d, psi1q, psi2q, psifd) average the per-variable
 values of a class; ``mean`` averages all variables. Samples where the estimate is not finite
 (a diverged filter) are left out and counted in ``coverage``.
+
+``recovery`` counts the failures a user would count, per scenario, over the frames after the
+fault is cleared: a *lost track* (median over the disturbed variables of
+||x_j - x_hat_j||_2 / ||x_j - x_j,pre||_2 above 1, i.e. worse than holding the pre-fault state)
+and the *time to recover* (from clearing until the median normalised error stays within a band
+to the end of the record). docs/metrics.md, "Failures a user would count", has the exact rules.
 """
 
 from __future__ import annotations
@@ -54,3 +60,97 @@ def summary(X, X_hat, names, kinds) -> dict:
             out[f"l2rel_dx_{k}"] = float(sel["l2rel_dx"].replace(np.inf, np.nan).mean())
             out[f"rmse_{k}"] = float(sel["rmse"].mean())
     return out
+
+
+def _quantile_inf(v, q: float) -> float:
+    """Linear-interpolated quantile q of v that may hold +inf (numpy's gives nan there); nan if empty."""
+    v = np.sort(np.asarray(v, dtype=np.float64))
+    if v.size == 0:
+        return float("nan")
+    h = (v.size - 1) * q
+    lo, hi = int(np.floor(h)), int(np.ceil(h))
+    if lo == hi:
+        return float(v[lo])
+    if np.isinf(v[hi]):
+        return float("inf")
+    return float(v[lo] + (h - lo) * (v[hi] - v[lo]))
+
+
+def recovery(X, X_hat, clear_frame, dt, *, band=0.1) -> dict:
+    """Lost track and time to recover, per scenario, over the post-clearing frames (docs/metrics.md).
+
+    X, X_hat: (n, T, n_vars) truth and estimate (X_hat may hold NaN); clear_frame: (n,) int, the first
+    frame after the fault is cleared (frames t >= clear_frame are post-clearing); dt: frame period [s];
+    band: the recovery band on the median normalised error.
+
+    Returns the summaries ``lost_track`` (count), ``lost_track_share`` (over all n),
+    ``recovered_share`` (finite time to recover, over the scored scenarios), ``recover_median_s``
+    and ``recover_p90_s`` (over the scored scenarios, inf counted as inf; nan if none), ``n_scored``,
+    and ``per_scenario``: a dict of (n,) arrays ``lost_track`` (bool), ``diverged`` (bool),
+    ``time_to_recover_s`` (float; inf never recovers, nan diverged/unscored) and ``ratio`` (median r).
+    Scored scenarios: not diverged and with at least one disturbed variable.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    X_hat = np.asarray(X_hat, dtype=np.float64)
+    if X.ndim != 3 or X.shape != X_hat.shape:
+        raise ValueError(f"truth {X.shape} and estimate {X_hat.shape} must be the same (n, T, n_vars)")
+    if not np.isfinite(X).all():
+        raise ValueError("the truth X must be finite")
+    n, T, _ = X.shape
+    c = np.asarray(clear_frame)
+    if c.shape != (n,) or not np.issubdtype(c.dtype, np.integer):
+        raise ValueError(f"clear_frame must be an integer array of shape ({n},), got {c.dtype} {c.shape}")
+    if (c < 0).any() or (c >= T).any():
+        raise ValueError(f"clear_frame must lie in [0, {T - 1}] (at least one post-clearing frame)")
+    if not dt > 0 or not band >= 0:
+        raise ValueError("dt must be > 0 and band >= 0")
+
+    frames = np.arange(T)
+    post = frames[None, :] >= c[:, None]  # (n, T)
+    n_post = (T - c).astype(np.float64)  # (n,)
+    diverged = ~(np.isfinite(X_hat) | ~post[..., None]).all(axis=(1, 2))  # non-finite post-clearing
+
+    x_pre = X[:, :1, :]  # (n, 1, V) each scenario's first sample
+    dx = np.where(post[..., None], X - x_pre, 0.0)
+    err = np.where(post[..., None] & np.isfinite(X_hat), X - X_hat, 0.0)
+    D = np.sqrt(np.sum(dx**2, axis=1))  # (n, V) post-clearing disturbance
+    E = np.sqrt(np.sum(err**2, axis=1))  # (n, V) post-clearing error (same arithmetic as D)
+    disturbed = D > 1e-9 * np.sqrt(n_post)[:, None] * (1 + np.abs(x_pre[:, 0, :]))
+    k = disturbed.sum(axis=1)  # (n,) disturbed variables per scenario
+    scored = ~diverged & (k > 0)
+
+    def masked_median(vals, mask, count):
+        """Median over the last axis of vals where mask holds (count of them > 0); nan where count = 0."""
+        srt = np.sort(np.where(mask, vals, np.inf), axis=-1)  # the unmasked values first, in order
+        cnt = np.broadcast_to(count, srt.shape[:-1])
+        lo = np.maximum(cnt - 1, 0) // 2
+        hi = np.maximum(cnt, 1) // 2
+        a = np.take_along_axis(srt, lo[..., None], axis=-1)[..., 0]
+        b = np.take_along_axis(srt, hi[..., None], axis=-1)[..., 0]
+        return np.where(cnt > 0, 0.5 * (a + b), np.nan)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = E / D
+        ratio = masked_median(r, disturbed, k)
+        s = D / np.sqrt(n_post)[:, None]  # RMS over the post-clearing frames of (x_j - x_pre,j)
+        e = masked_median(np.abs(err) / s[:, None, :], disturbed[:, None, :], k[:, None])  # (n, T)
+    ratio = np.where(scored, ratio, np.nan)
+    lost = scored & (ratio > 1)
+
+    out_band = post & ~(e <= band)  # post-clearing frames outside the band
+    any_out = out_band.any(axis=1)
+    last_out = T - 1 - np.argmax(out_band[:, ::-1], axis=1)  # last out-of-band frame (if any)
+    t_r = np.where(any_out, last_out + 1, c)  # first frame from which e stays in the band
+    ttr = np.where(t_r < T, (t_r - c) * float(dt), np.inf)
+    ttr = np.where(scored, ttr, np.nan)
+
+    times = ttr[scored]
+    return {
+        "lost_track": int(lost.sum()),
+        "lost_track_share": float(lost.sum() / n) if n else float("nan"),
+        "recovered_share": float(np.isfinite(times).mean()) if times.size else float("nan"),
+        "recover_median_s": _quantile_inf(times, 0.5),
+        "recover_p90_s": _quantile_inf(times, 0.9),
+        "n_scored": int(scored.sum()),
+        "per_scenario": {"lost_track": lost, "diverged": diverged, "time_to_recover_s": ttr, "ratio": ratio},
+    }

@@ -13,7 +13,7 @@ import pandas as pd  # noqa: E402
 
 from grid_models.atomic import atomic_write  # noqa: E402
 
-from .leaderboard import _layout_order  # noqa: E402
+from .leaderboard import _layout_order, normalise, world_name  # noqa: E402
 from .metrics import CLASSES  # noqa: E402
 
 
@@ -28,8 +28,8 @@ def _save(fig, path: Path, dpi: int) -> Path:
 
 def heatmap(df: pd.DataFrame, path: Path) -> Path | None:
     """l2,rel per variable class (rows) and layout (columns), one panel per estimator."""
-    ok = df[(df["status"] == "ok") & (df["noise"] == df["noise"].min()) & (df["dropout"] == 0)
-            & (df["model_error"] == 0)]
+    df = headline_world(df)
+    ok = df[(df["status"] == "ok") & (df["noise"] == df["noise"].min()) & (df["dropout"] == 0)]
     cols = [c for c in CLASSES if f"l2rel_{c}" in ok.columns]
     ests = list(dict.fromkeys(ok["estimator"]))
     if ok.empty or not cols:
@@ -49,31 +49,57 @@ def heatmap(df: pd.DataFrame, path: Path) -> Path | None:
                         color="w" if M[i, j] < np.nanmean(M) else "k")
         ax.set_title(est, fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    fig.suptitle("ℓ2,rel [%] per variable class and PMU layout")
+    fig.suptitle(f"ℓ2,rel [%] per variable class and PMU layout ({_world_of(ok)})")
     fig.tight_layout()
     return _save(fig, path, dpi=100)
 
 
+def headline_world(df: pd.DataFrame) -> pd.DataFrame:
+    """The rows of the world a single-world plot shows: a real grid's (the largest mismatch, breakers
+    told) where the results have it, else the paper's world, else the first."""
+    df = normalise(df)
+    worlds = sorted({(float(m), str(e)) for m, e in zip(df["mismatch"], df["events"])})
+    real = [w for w in worlds if w[0] > 0 and w[1] == "breakers"]
+    m, e = real[-1] if real else ((0.0, "oracle") if (0.0, "oracle") in worlds else worlds[0])
+    return df[(df["mismatch"] == m) & (df["events"] == e)]
+
+
+def _world_of(rows: pd.DataFrame) -> str:
+    r = rows.iloc[0]
+    return world_name(float(r["mismatch"]), str(r["events"]))
+
+
 def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
-    """Mean l2,rel against the number of PMUs, one line per estimator (A-layouts and others)."""
-    ok = df[(df["status"] == "ok") & (df["dropout"] == 0) & (df["model_error"] == 0)]
+    """Mean l2,rel against the number of PMUs, one line per estimator, one panel per world; a log
+    error axis where the values span more than two decades."""
+    df = normalise(df)
+    ok = df[(df["status"] == "ok") & (df["dropout"] == 0)]
     if ok.empty or ok["n_pmus"].nunique() < 2:
         return None
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for est in dict.fromkeys(ok["estimator"]):
-        sub = ok[ok["estimator"] == est].groupby("n_pmus")["l2rel"].mean()
-        ax.plot(sub.index, sub.values, marker="o", label=est)
-    ax.set_xscale("log")
-    ax.set_xlabel("number of PMUs")
-    ax.set_ylabel("mean ℓ2,rel [%]")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    worlds = sorted({(float(m), str(e)) for m, e in zip(ok["mismatch"], ok["events"])})
+    fig, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 4.4), squeeze=False, sharey=True)
+    values = ok["l2rel"][np.isfinite(ok["l2rel"]) & (ok["l2rel"] > 0)]
+    log = len(values) and values.max() / values.min() > 100
+    for ax, (m, e) in zip(axes[0], worlds):
+        part = ok[(ok["mismatch"] == m) & (ok["events"] == e)]
+        for est in dict.fromkeys(part["estimator"]):
+            sub = part[part["estimator"] == est].groupby("n_pmus")["l2rel"].mean()
+            ax.plot(sub.index, sub.values, marker="o", label=est)
+        ax.set_xscale("log")
+        if log:
+            ax.set_yscale("log")
+        ax.set_xlabel("number of PMUs")
+        ax.set_title(world_name(m, e), fontsize=8)
+        ax.grid(alpha=0.3, which="both")
+    axes[0][0].set_ylabel("mean ℓ2,rel [%]")
+    axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path, dpi=100)
 
 
 def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Path, t=None) -> Path | None:
     """One test fault: V, f, theta at buses 12, 16, 28, 39; omega, delta, psi's of G01 and G05."""
+    df = headline_world(df)
     ok = df[(df["status"] == "ok") & df["key"].notna()]
     if ok.empty:
         return None
@@ -107,6 +133,6 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     axes.flat[0].legend(fontsize=7)
     unions = sorted(set(sub.loc[in_union, "layout"]))
     fig.suptitle(f"Reconstruction of one test fault, layout {layout}"
-                 + (f" (ensembles on {', '.join(unions)})" if unions else ""))
+                 + (f" (ensembles on {', '.join(unions)})" if unions else "") + f"; {_world_of(sub)}")
     fig.tight_layout()
     return _save(fig, path, dpi=90)

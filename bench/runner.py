@@ -11,6 +11,8 @@ its error and the sweep goes on.
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 import traceback
 from pathlib import Path
@@ -53,7 +55,7 @@ def layout_buses(layout: str, case) -> list[int]:
 
 
 def build_estimator(cell: Cell, case):
-    from estimators.registry import get_estimator_class, make_estimator
+    from estimators.registry import make_estimator
 
     spec = cell.estimator
     params = dict(spec.params)
@@ -64,105 +66,211 @@ def build_estimator(cell: Cell, case):
         n = len(spec.layouts) if spec.layouts else len(members)
         if len(members) == 1:
             members = members * n
-        built = [make_estimator(m["name"], **_axis_params(get_estimator_class(m["name"]), m.get("params", {}),
-                                                          cell)) for m in members]
+        built = [make_estimator(m["name"], **m.get("params", {})) for m in members]
         layouts = [layout_buses(lay, case) for lay in spec.layouts] if spec.layouts else None
         return make_estimator("ensemble", members=built, layouts=layouts, **params)
-    return make_estimator(spec.name, **_axis_params(get_estimator_class(spec.name), params, cell))
+    return make_estimator(spec.name, **params)
 
 
-def _axis_params(cls, params, cell):
-    """The cell's Kalman axes go to the estimators that take them."""
-    names = cls._param_names()
-    out = dict(params)
-    if "model_error" in names:
-        out.setdefault("model_error", cell.model_error)
-        out.setdefault("model_seed", cell.seed)
-    if "topology_known" in names:
-        out.setdefault("topology_known", cell.topology_known)
-    return out
+def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, progress=False):
+    """The test trajectories X of the world ``mismatch`` and the PMU measurements Z of them.
+
+    The measurements are drawn over the whole dataset with the test rows replaced by the world's,
+    so that at mismatch 0 every scenario gets exactly the noise it always had, and in any world
+    the noise of a scenario does not depend on which world it is."""
+    from grid_models.pmu import measure, pmu_columns
+
+    X_all = np.asarray(ds.X)
+    if mismatch:
+        key = (ds.manifest["content_hash"], float(mismatch), int(seed))
+        if key not in _WORLDS:
+            from grid_models.worlds import build_world
+
+            _WORLDS.clear()
+            _WORLDS[key] = build_world(ds, float(mismatch), seed=int(seed), split="test", progress=progress)
+        world = _WORLDS[key]
+        pos = {int(i): j for j, i in enumerate(world.index)}
+        X_test = np.asarray(world.X[[pos[int(i)] for i in test_idx]], dtype=np.float64)
+    else:
+        world = None
+        X_test = np.asarray(X_all[test_idx], dtype=np.float64)
+    cols = pmu_columns(ds.variable_names, buses)
+    sub = np.asarray(X_all[:, :, cols])  # only the PMU channels of every scenario: the noise draws' shape
+    sub[test_idx] = X_test[:, :, cols]
+    names = [ds.variable_names[c] for c in cols]
+    Z, _ = measure(sub, names, buses, pmu, seed=seed, dataset_rate=ds.rate,
+                   f_nominal_hz=_nominal_hz(ds))
+    return X_test, Z[test_idx], world
 
 
-def run_cell(cell: Cell, suite_dataset: dict, evaluation: dict, out_dir: str) -> dict:
-    """Fit, estimate, score one cell; never raises (errors become the row's status)."""
+_WORLDS: dict = {}
+
+
+def _nominal_hz(ds) -> float:
+    from grid_models.io import load_case
+
+    return float(load_case(ds.manifest["spec"]["case"]).frequency_hz)
+
+
+def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> list[dict]:
+    """Fit once (or load the saved fit) and score in the world of every cell of ``cells``, which
+    share one fit key. Never raises: errors become each row's status."""
     import warnings
 
     from scipy.linalg import LinAlgWarning
 
-    t_start = time.perf_counter()
-    row = dict(cell.identity())
+    rows = []
+    state: dict = {}
+    for cell in cells:
+        t_start = time.perf_counter()
+        row = dict(cell.identity())
+        try:
+            with warnings.catch_warnings():
+                # filterpy inverts near-singular innovation covariances of weakly observable layouts;
+                # the filter's own divergence accounting judges the result, the warning only floods the log
+                warnings.simplefilter("ignore", LinAlgWarning)
+                result = _run(cell, suite_dataset, evaluation, Path(out_dir), state)
+            row.update(result)
+            row["status"] = "skipped" if result.get("status_detail", "").startswith("skipped") else "ok"
+            row["error"] = ""
+        except Exception as exc:  # a failing cell is recorded, the sweep goes on
+            row["status"] = "error"
+            row["error"] = f"{type(exc).__name__}: {exc}"
+            row["traceback"] = traceback.format_exc(limit=6)
+        row["cell_seconds"] = time.perf_counter() - t_start
+        row.update({f"env_{k}": v for k, v in environment().items()})
+        rows.append(row)
+    return rows
+
+
+def run_cell(cell: Cell, suite_dataset: dict, evaluation: dict, out_dir: str) -> dict:
+    """Fit (or load the fit), estimate, score one cell; never raises."""
+    return run_group([cell], suite_dataset, evaluation, out_dir)[0]
+
+
+def _fitted(cell, suite_dataset, evaluation, out_dir: Path, state: dict):
+    """The fitted estimator of the cell's fit key: kept from the group's previous cell, loaded from
+    ``OUT/fits/KEY`` where a run saved it, or fitted now (and saved)."""
+    ds = dataset_for(suite_dataset)
+    fit_key = cell.fit_key(ds.manifest["content_hash"], code_version())
+    if state.get("key") == fit_key:
+        if "error" in state:  # the group's fit failed: each of its cells reports that error
+            raise state["error"]
+        return state
     try:
-        with warnings.catch_warnings():
-            # filterpy inverts near-singular innovation covariances of weakly observable layouts;
-            # the filter's own divergence accounting judges the result, the warning only floods the log
-            warnings.simplefilter("ignore", LinAlgWarning)
-            result = _run(cell, suite_dataset, evaluation, Path(out_dir))
-        row.update(result)
-        row["status"] = "skipped" if result.get("status_detail", "").startswith("skipped") else "ok"
-        row["error"] = ""
-    except Exception as exc:  # a failing cell is recorded, the sweep goes on
-        row["status"] = "error"
-        row["error"] = f"{type(exc).__name__}: {exc}"
-        row["traceback"] = traceback.format_exc(limit=6)
-    row["cell_seconds"] = time.perf_counter() - t_start
-    row.update({f"env_{k}": v for k, v in environment().items()})
-    return row
+        return _fit_now(cell, ds, fit_key, evaluation, out_dir, state)
+    except Exception as exc:
+        state.clear()
+        state.update(key=fit_key, error=exc)
+        raise
 
 
-def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path) -> dict:
-    from bench.metrics import summary
-    from estimators.base import Problem, Trajectories
+def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
+    from estimators.base import Estimator, Problem, Trajectories
     from grid_models.dynamics import GridModel
     from grid_models.io import load_case
     from grid_models.pmu import PMUModel, channel_names
 
-    ds = dataset_for(suite_dataset)
     case = load_case(ds.manifest["spec"]["case"])
     buses = layout_buses(cell.layout, case)
-    Z, _ = ds.measurements(buses, PMUModel(alpha=cell.noise, dropout=cell.dropout), seed=cell.seed)
-    X = np.asarray(ds.X, dtype=np.float64)
-    scen = ds.scenario_list()
     est = build_estimator(cell, case)
     grid = GridModel(case) if "grid_model" in est.needs else None
     problem = Problem(tuple(buses), tuple(channel_names(buses)), tuple(ds.variable_names),
-                      tuple(ds.variables["unit"]), 1.0 / ds.rate, cell.noise, cell.dropout, grid)
-    why = est.skip_reason(problem)
-    if why:
-        return {"status_detail": f"skipped: {why}"}
+                      tuple(ds.variables["unit"]), 1.0 / ds.rate, cell.noise, cell.dropout, grid,
+                      cell.noise_model or None)
+    pmu = PMUModel(alpha=cell.noise, dropout=cell.dropout, error_model=cell.noise_model or None)
+    state.clear()
+    state.update(key=fit_key, ds=ds, case=case, buses=buses, problem=problem, pmu=pmu, est=est, fit_s=np.nan,
+                 skip=est.skip_reason(problem))
+    if state["skip"]:
+        return state
+    fit_dir = out_dir / "fits" / fit_key
+    if (fit_dir / "estimator.json").exists():
+        try:
+            state["est"] = Estimator.load(fit_dir, grid)
+            state["fit_s"] = json.loads((fit_dir / "fit.json").read_text())["fit_s"]
+            return state
+        except Exception:  # an unreadable saved fit is refitted
+            shutil.rmtree(fit_dir, ignore_errors=True)
+    Z, _ = ds.measurements(buses, pmu, seed=cell.seed, f_nominal_hz=float(case.frequency_hz))
+    X = np.asarray(ds.X, dtype=np.float64)
 
-    def part(name, cap=0):
+    def part(name):  # no events: a fit must not depend on the world it will be scored in
         idx = ds.split_index(name)
-        if cap:
-            idx = idx[:cap]
-        return idx, Trajectories(Z[idx], X[idx], [scen[i] for i in idx])
+        return Trajectories(Z[idx], X[idx], None)
 
-    _, train = part("train")
-    _, val = part("val")
-    test_idx, test = part("test", int(evaluation.get("test_scenarios", 0)))
     t0 = time.perf_counter()
-    est.fit(problem, train, val, seed=cell.seed)
-    fit_s = time.perf_counter() - t0
+    est.fit(problem, part("train"), part("val"), seed=cell.seed)
+    state["fit_s"] = time.perf_counter() - t0
+    _save_fit(est, fit_dir, state["fit_s"])
+    return state
+
+
+def _save_fit(est, fit_dir: Path, fit_s: float) -> None:
+    """Save the fitted estimator whole or not at all (a temporary directory, then renamed)."""
+    tmp = fit_dir.with_name(fit_dir.name + f".tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        est.save(tmp)
+        (tmp / "fit.json").write_text(json.dumps({"fit_s": fit_s}))
+        shutil.rmtree(fit_dir, ignore_errors=True)
+        os.replace(tmp, fit_dir)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)  # not saved: a later run fits again
+
+
+def _delay(evaluation) -> int:
+    return int(evaluation.get("breaker_delay", 0))
+
+
+def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> dict:
+    from bench.metrics import recovery, summary
+    from estimators.base import Trajectories
+    from estimators.events import EventInfo
+
+    st = _fitted(cell, suite_dataset, evaluation, out_dir, state)
+    if st["skip"]:
+        return {"status_detail": f"skipped: {st['skip']}"}
+    ds, est, problem = st["ds"], st["est"], st["problem"]
+    scen = ds.scenario_list()
+    test_idx = ds.split_index("test")
+    cap = int(evaluation.get("test_scenarios", 0))
+    if cap:
+        test_idx = test_idx[:cap]
+    X_test, Z_test, world = world_test_data(ds, cell.mismatch, cell.seed, test_idx, st["buses"], st["pmu"])
+    told = [EventInfo.from_scenario(scen[i], cell.events, delay_frames=_delay(evaluation), dt=problem.dt)
+            for i in test_idx]
+    test = Trajectories(Z_test, X_test, told)
+    est.reset_failures()
     t0 = time.perf_counter()
-    X_hat = est.estimate_many(test.Z, test.scenarios)
+    X_hat = est.estimate_many(test.Z, test.events)
     est_s = time.perf_counter() - t0
     kinds = list(ds.variables["kind"])
     metrics = summary(test.X, X_hat, problem.variables, kinds)
+    clear_frame = np.array([int(np.floor(scen[i].t_clear / problem.dt + 1e-9)) + 1 for i in test_idx])
+    rec = recovery(test.X, X_hat, np.minimum(clear_frame, X_hat.shape[1] - 1), problem.dt)
     fails = est.failures()
     diverged = sum(1 for f in fails if f.get("kind") == "diverged")
-    observ = sum(1 for f in fails if f.get("kind") == "observability")
     p50, p99 = _latency(est, test, int(evaluation.get("latency_steps", 100)))
     samples = out_dir / "samples"
     samples.mkdir(parents=True, exist_ok=True)
-    key = cell.key(ds.manifest["content_hash"], code_version())
+    key = cell.key(ds.manifest["content_hash"], code_version(), evaluation)
     atomic_write(samples / f"{key}.npz", lambda p: save_npz(p, x_hat=X_hat[0].astype(np.float32),
                                                           x_true=test.X[0].astype(np.float32),
                                                           z=test.Z[0].astype(np.float32)))
     n_test = len(test_idx)
-    return {**metrics, "fit_s": fit_s, "estimate_s": est_s, "latency_p50_ms": p50, "latency_p99_ms": p99,
+    n_lost = int(rec["lost_track"])
+    return {**metrics, "fit_s": st["fit_s"], "estimate_s": est_s, "latency_p50_ms": p50, "latency_p99_ms": p99,
             "n_test_scenarios": n_test, "diverged": diverged, "diverged_share": diverged / n_test,
-            "observability_failures": observ, "observability_share": observ / n_test,
-            "n_pmus": len(buses), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
-            "key": key, "test_scenario_ids": json.dumps([int(i) for i in test_idx]), "status_detail": ""}
+            "lost_track": n_lost, "lost_track_share": n_lost / n_test,
+            "failed": diverged + n_lost, "failed_share": (diverged + n_lost) / n_test,
+            "recover_median_s": rec["recover_median_s"], "recover_p90_s": rec["recover_p90_s"],
+            "recovered_share": rec["recovered_share"], "world_hash": world.world_hash if world is not None else "",
+            "world_redrawn": int(world.n_redrawn) if world is not None else 0,
+            **est.layout_diagnostics(),
+            "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
+            "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
+            "test_scenario_ids": json.dumps([int(i) for i in test_idx]), "status_detail": ""}
 
 
 def _latency(est, test, steps):
@@ -170,7 +278,7 @@ def _latency(est, test, steps):
     if steps <= 0:
         return np.nan, np.nan
     z = test.Z[0]
-    state = est.init_state(test.scenarios[0])
+    state = est.init_state(test.events[0])
     times = []
     for t in range(min(steps + 1, len(z))):
         t0 = time.perf_counter()
@@ -181,6 +289,9 @@ def _latency(est, test, steps):
 
 
 # ---- the sweep --------------------------------------------------------------------------------
+SELECT_KEYS = ("estimator", "layout", "noise", "noise_model", "dropout", "mismatch", "events", "seed")
+
+
 def select(cells, only: str | None):
     """``only``: "estimator=ukf,layout=A5" (a key may repeat: estimator=ukf,estimator=ekf)."""
     if not only:
@@ -190,9 +301,8 @@ def select(cells, only: str | None):
         if "=" not in part:
             raise DsebenchError(f"--only {only!r}: give key=value pairs, e.g. estimator=ukf,layout=A5")
         k, v = (s.strip() for s in part.split("=", 1))
-        if k not in ("estimator", "layout", "noise", "dropout", "model_error", "topology_known", "seed"):
-            raise DsebenchError(f"--only: unknown key {k!r} (estimator, layout, noise, dropout, model_error, "
-                                "topology_known, seed)")
+        if k not in SELECT_KEYS:
+            raise DsebenchError(f"--only: unknown key {k!r} ({', '.join(SELECT_KEYS)})")
         wanted.setdefault(k, set()).add(v)
 
     def match(c):
@@ -221,41 +331,58 @@ def _float_eq(a, b):
 
 def run_suite(suite: Suite, out_dir, *, only=None, jobs: int = 1, executor: str = "local", scheduler=None,
               resume: bool = False, progress: bool = True) -> pd.DataFrame:
+    """Run the suite's missing cells; fit each fit point once and score it in all its worlds."""
     out = Path(out_dir)
     cells_dir = out / "cells"
     cells = select(suite.cells(), only)
     ds = dataset_for(suite.dataset)
-    keys = {c: c.key(ds.manifest["content_hash"], code_version()) for c in cells}  # cells hash by identity
-    # cells are keyed by their content (estimator, data, axes, seed, code): a cell already in OUT is
-    # exactly this computation, so a second run (or one after an interruption) only does what is missing
+    keys = {c: c.key(ds.manifest["content_hash"], code_version(), suite.evaluation) for c in cells}
+    # cells are keyed by their content (estimator, data, axes, world, seed, source code): a cell already
+    # in OUT is exactly this computation, so a second run (or one after an interruption, or after a
+    # commit that changed only docs or tests) only does what is missing
     done = {p.stem for p in cells_dir.glob("*.json")} if cells_dir.exists() else set()
     cells_dir.mkdir(parents=True, exist_ok=True)
     todo = [c for c in cells if keys[c] not in done]
+    _build_worlds(ds, todo, jobs, progress)
+    groups: dict[str, list] = {}
+    for c in todo:  # one job per fit: the fit, then every world it is scored in
+        groups.setdefault(c.fit_key(ds.manifest["content_hash"], code_version()), []).append(c)
     bar = _bar(len(cells), len(cells) - len(todo), progress)
 
-    def store(row, cell):
-        atomic_write(cells_dir / f"{keys[cell]}.json", lambda p: Path(p).write_text(json.dumps(_plain(row))))
-        bar.update(1)
+    def store(rows, group):
+        for row, cell in zip(rows, group):
+            atomic_write(cells_dir / f"{keys[cell]}.json", lambda p: Path(p).write_text(json.dumps(_plain(row))))
+            bar.update(1)
 
     args = (suite.dataset, suite.evaluation, str(out))
+    work = list(groups.values())
     try:
         if executor == "dask":
-            _run_dask(todo, args, store, jobs, scheduler)
+            _run_dask(work, args, store, jobs, scheduler)
         elif jobs > 1:
             from concurrent.futures import ProcessPoolExecutor, as_completed
 
             with ProcessPoolExecutor(max_workers=jobs, initializer=_share_cores, initargs=(jobs,)) as pool:
-                futures = {pool.submit(run_cell, c, *args): c for c in todo}
+                futures = {pool.submit(run_group, g, *args): g for g in work}
                 for fut in as_completed(futures):
                     store(fut.result(), futures[fut])
         elif executor == "local":
-            for c in todo:
-                store(run_cell(c, *args), c)
+            for g in work:
+                store(run_group(g, *args), g)
         else:
             raise DsebenchError(f"unknown executor {executor!r} (local, dask)")
     finally:
         bar.close()
     return collect(out, suite, keys=set(keys.values()))
+
+
+def _build_worlds(ds, cells, jobs, progress):
+    """Simulate the test scenarios of every mismatch world the cells need, once, before the cells
+    run (in parallel over scenarios; the cells then load them from the dataset's directory)."""
+    from grid_models.worlds import build_world
+
+    for m, seed in sorted({(c.mismatch, c.seed) for c in cells if c.mismatch}):
+        build_world(ds, m, seed=seed, split="test", n_jobs=max(1, jobs), progress=progress)
 
 
 def _share_cores(jobs: int) -> None:
@@ -279,7 +406,7 @@ def _run_dask(todo, args, store, jobs, scheduler):
         cluster = LocalCluster(n_workers=max(1, jobs), threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster)
     try:
-        futures = {client.submit(run_cell, c, *args, pure=False): c for c in todo}
+        futures = {client.submit(run_group, g, *args, pure=False): g for g in todo}
         for fut in as_completed(list(futures)):
             store(fut.result(), futures[fut])
     finally:
@@ -314,7 +441,13 @@ def collect(out_dir, suite: Suite | None = None, keys=None) -> pd.DataFrame:
     df = pd.DataFrame(rows)
     order = {c.identity()["estimator"]: i for i, c in enumerate(suite.cells())} if suite else {}
     df["_order"] = df["estimator"].map(order).fillna(len(order))
-    df = df.sort_values(["_order", "layout", "noise", "dropout", "model_error", "topology_known", "seed"]) \
+    for k in ("noise_model", "events"):  # results of earlier versions lack the new axes
+        if k not in df.columns:
+            df[k] = "" if k == "noise_model" else "oracle"
+    if "mismatch" not in df.columns:
+        df["mismatch"] = 0.0
+    df["noise_model"] = df["noise_model"].fillna("")
+    df = df.sort_values(["_order", "layout", "noise", "noise_model", "dropout", "mismatch", "events", "seed"]) \
         .drop(columns="_order").reset_index(drop=True)
     atomic_write(out / "results.csv", lambda p: df.to_csv(p, index=False))
     atomic_write(out / "results.parquet", lambda p: df.to_parquet(p, index=False))

@@ -20,16 +20,20 @@ A suite::
     label = "SHRED mean B1-B3"
     layouts = ["B1", "B2", "B3"]         # an ensemble over PMU clusters: its own layout axis
     params = { members = [{ name = "shred", params = { epochs = 3 } }] }   # one member spec, repeated
+    breaker_delay = 0                    # frames by which breaker telemetry arrives late (events = "breakers")
     [sweep]                              # the axes; the runner takes their product
     layout = ["A5", "A8", "16,39"]       # layout names or explicit bus lists
-    noise = [0.0, 0.15]                  # PMU noise level alpha
+    noise = [0.0, 0.15, "c37.118"]       # PMU noise level alpha, or a named PMU error model
     dropout = [0.0]                      # PMU frame-loss probability
-    model_error = [0.0]                  # Kalman filters' model mismatch (fraction)
-    topology_known = [true]              # Kalman filters told the topology
+    mismatch = [0.0, 0.05]               # the world: test trajectories from a grid that differs from the
+                                         #   design model by up to this fraction (0: the design model itself)
+    events = ["oracle", "breakers"]      # what estimators are told of events: oracle, breakers, none
     seeds = [0]
 
-Axes an estimator does not use (model error and topology for learned estimators) collapse to
-their first value for it, so the same computation is never repeated under two names.
+A fit depends on the estimator, its parameters, the layout, noise, dropout, seed and the
+training data; ``mismatch`` and ``events`` are the world it is scored in. The runner fits each
+estimator once per fit point and scores it in every world of the sweep (see
+:mod:`bench.runner`).
 """
 
 from __future__ import annotations
@@ -47,10 +51,16 @@ SUITES_DIR = Path(__file__).resolve().parent / "suites"
 
 TOP_KEYS = {"name", "description", "dataset", "evaluation", "estimators", "sweep"}
 DATASET_KEYS = {"preset", "scenarios", "seed"}
-EVAL_KEYS = {"test_scenarios", "latency_steps"}
+EVAL_KEYS = {"test_scenarios", "latency_steps", "breaker_delay"}
 ESTIMATOR_KEYS = {"name", "label", "params", "layouts"}
-SWEEP_KEYS = {"layout", "noise", "dropout", "model_error", "topology_known", "seeds"}
-SWEEP_DEFAULTS = {"noise": [0.0], "dropout": [0.0], "model_error": [0.0], "topology_known": [True], "seeds": [0]}
+SWEEP_KEYS = {"layout", "noise", "dropout", "mismatch", "events", "seeds"}
+SWEEP_DEFAULTS = {"noise": [0.0], "dropout": [0.0], "mismatch": [0.0], "events": ["oracle"], "seeds": [0]}
+#: axes of earlier versions, and what replaced them
+RETIRED_KEYS = {"model_error": "mismatch (the grid that makes the test data differs from the design model, "
+                               "for every estimator)",
+                "topology_known": 'events ("oracle" for true, "none" for false, or "breakers")'}
+#: the axes that say in which world a fitted estimator is scored (not what it is fitted on)
+WORLD_AXES = ("mismatch", "events")
 
 
 class SuiteError(DsebenchError):
@@ -70,28 +80,35 @@ class EstimatorSpec:
 
 @dataclass(frozen=True, eq=False)
 class Cell:
-    """One run: an estimator on one point of the sweep."""
+    """One run: an estimator on one point of the sweep, scored in one world (mismatch, events)."""
 
     suite: str
     estimator: EstimatorSpec
     layout: str
     noise: float
     dropout: float
-    model_error: float
-    topology_known: bool
+    mismatch: float
+    events: str
     seed: int
+    noise_model: str = ""  # a named PMU error model ("c37.118") on top of alpha, or ""
 
     def identity(self) -> dict:
         return {"suite": self.suite, "estimator": self.estimator.label, "estimator_name": self.estimator.name,
                 "params": json.dumps(self.estimator.params, sort_keys=True), "layout": self.layout,
-                "noise": self.noise, "dropout": self.dropout, "model_error": self.model_error,
-                "topology_known": self.topology_known, "seed": self.seed}
+                "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
+                "mismatch": self.mismatch, "events": self.events, "seed": self.seed}
 
-    def key(self, dataset_hash: str, code_version: str) -> str:
+    def fit_key(self, dataset_hash: str, code_version: str) -> str:
+        """What the fitted estimator depends on: everything but the world."""
         payload = json.dumps({"estimator": self.estimator.key(), "dataset": dataset_hash, "layout": self.layout,
-                              "noise": self.noise, "dropout": self.dropout, "model_error": self.model_error,
-                              "topology_known": self.topology_known, "seed": self.seed, "code": code_version},
-                             sort_keys=True)
+                              "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
+                              "seed": self.seed, "code": code_version}, sort_keys=True)
+        return hashlib.sha256(payload.encode()).hexdigest()[:20]
+
+    def key(self, dataset_hash: str, code_version: str, evaluation: dict | None = None) -> str:
+        """The cell: its fit, the world it is scored in and how it is scored."""
+        payload = json.dumps({"fit": self.fit_key(dataset_hash, code_version), "mismatch": self.mismatch,
+                              "events": self.events, "evaluation": evaluation or {}}, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
 
@@ -106,29 +123,22 @@ class Suite:
     sweep: dict = field(default_factory=dict)
 
     def cells(self) -> list[Cell]:
-        from estimators.registry import get_estimator_class
-
-        def needs_grid(name, params):
-            if name == "ensemble":
-                return any(needs_grid(m["name"], m.get("params", {})) for m in params.get("members", []))
-            needs = get_estimator_class(name).needs
-            return isinstance(needs, frozenset) and "grid_model" in needs
-
-        out, seen = [], set()
+        out = []
         for est in self.estimators:
-            uses_model = needs_grid(est.name, est.params)
             layouts = ["+".join(est.layouts)] if est.layouts else self.sweep["layout"]
-            for layout, noise, dropout, me, topo, seed in itertools.product(
-                    layouts, self.sweep["noise"], self.sweep["dropout"], self.sweep["model_error"],
-                    self.sweep["topology_known"], self.sweep["seeds"]):
-                if not uses_model:
-                    me, topo = self.sweep["model_error"][0], self.sweep["topology_known"][0]
-                cell = Cell(self.name, est, str(layout), float(noise), float(dropout), float(me), bool(topo), int(seed))
-                ident = json.dumps(cell.identity(), sort_keys=True)
-                if ident not in seen:
-                    seen.add(ident)
-                    out.append(cell)
+            for layout, noise, dropout, seed, mismatch, events in itertools.product(
+                    layouts, self.sweep["noise"], self.sweep["dropout"], self.sweep["seeds"],
+                    self.sweep["mismatch"], self.sweep["events"]):
+                alpha, model = parse_noise(noise)
+                out.append(Cell(self.name, est, str(layout), alpha, float(dropout), float(mismatch), str(events),
+                                int(seed), model or ""))
         return out
+
+
+def parse_noise(value):
+    from grid_models.pmu import parse_noise as parse
+
+    return parse(value)
 
 
 def _fail(path, key, msg):
@@ -146,13 +156,20 @@ def _check_keys(path, where, table, allowed):
 def _list_of(path, key, value, kind):
     if not isinstance(value, list) or not value:
         _fail(path, key, "must be a non-empty list")
+    kinds = kind if isinstance(kind, tuple) else (kind,)
     for v in value:
-        ok = isinstance(v, kind) and not (kind in (int, float) and isinstance(v, bool))
-        if kind is float:
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+        ok = any(_is(v, k) for k in kinds)
         if not ok:
-            _fail(path, key, f"entry {v!r} is not a {kind.__name__}")
+            _fail(path, key, f"entry {v!r} is not a {' or '.join(k.__name__ for k in kinds)}")
     return list(value)
+
+
+def _is(v, kind):
+    if kind is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if kind is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    return isinstance(v, kind)
 
 
 def shipped_suites() -> dict[str, Path]:
@@ -191,7 +208,7 @@ def load_suite(spec: str) -> Suite:
     ev = data.get("evaluation", {})
     _check_keys(path, "evaluation", ev, EVAL_KEYS)
     for k in EVAL_KEYS:
-        if k in ev and (not isinstance(ev[k], int) or ev[k] < 0):
+        if k in ev and (not isinstance(ev[k], int) or isinstance(ev[k], bool) or ev[k] < 0):
             _fail(path, f"evaluation.{k}", "must be a non-negative integer")
 
     from estimators.registry import available
@@ -218,22 +235,38 @@ def load_suite(spec: str) -> Suite:
         specs.append(EstimatorSpec(e["name"], label, params, layouts))
 
     sw = data["sweep"]
+    for k, why in RETIRED_KEYS.items():
+        if isinstance(sw, dict) and k in sw:
+            _fail(path, f"sweep.{k}", f"this axis was retired; use {why}")
     _check_keys(path, "sweep", sw, SWEEP_KEYS)
     if "layout" not in sw:
         _fail(path, "sweep.layout", "missing")
     sweep = {"layout": _list_of(path, "sweep.layout", sw["layout"], str)}
     for k, default in SWEEP_DEFAULTS.items():
-        kind = {"noise": float, "dropout": float, "model_error": float, "topology_known": bool, "seeds": int}[k]
+        kind = {"noise": (float, str), "dropout": float, "mismatch": float, "events": str, "seeds": int}[k]
         sweep[k] = _list_of(path, f"sweep.{k}", sw.get(k, default), kind)
-    for a in sweep["noise"]:
-        if a < 0:
-            _fail(path, "sweep.noise", f"noise level {a} must be >= 0")
+    for i, a in enumerate(sweep["noise"]):
+        try:
+            parse_noise(a)
+        except DsebenchError as exc:
+            _fail(path, f"sweep.noise[{i}]", str(exc))
     for p in sweep["dropout"]:
         if not 0 <= p < 1:
             _fail(path, "sweep.dropout", f"dropout {p} must lie in [0, 1)")
-    for me in sweep["model_error"]:
-        if not 0 <= me < 1:
-            _fail(path, "sweep.model_error", f"model error {me} must lie in [0, 1)")
+    for i, m in enumerate(sweep["mismatch"]):
+        if not 0 <= m < 1:
+            _fail(path, f"sweep.mismatch[{i}]", f"mismatch {m} must be a fraction in [0, 1)")
+    from estimators.events import LEVELS
+
+    for i, e in enumerate(sweep["events"]):
+        if e not in LEVELS:
+            _fail(path, f"sweep.events[{i}]", f"unknown events level {e!r} (allowed: {', '.join(LEVELS)})")
+    for k, values in sweep.items():
+        if len(set(map(repr, values))) != len(values):
+            _fail(path, f"sweep.{k}", "lists a value twice")
+    delay = ev.get("breaker_delay", 0)
+    if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
+        _fail(path, "evaluation.breaker_delay", f"breaker delay {delay!r} must be a whole number of frames >= 0")
     from grid_models.io import load_case
 
     case = load_case("ieee39")

@@ -6,7 +6,7 @@ Every estimator, learned or model-based, built-in or a plugin, is run the same w
    (scikit-learn's rule), so ``get_params()`` and ``clone()`` work for every estimator;
 2. ``est.fit(problem, train, val, seed=...)`` learns from training trajectories and/or the
    grid model, as the class declares in ``needs``, and returns ``est``;
-3. ``state = est.init_state(scenario)`` then ``state, x_hat = est.step(state, z_t)`` for each
+3. ``state = est.init_state(events)`` then ``state, x_hat = est.step(state, z_t)`` for each
    PMU frame (diffrax's explicit per-step state, so streaming and per-step latency are
    measured the same way for every estimator); ``est.estimate(Z)`` runs a whole stream and by
    default loops ``step`` (override it to vectorise; it must give the same numbers).
@@ -74,7 +74,9 @@ class Problem:
 
     ``layout``: PMU bus numbers; ``channels``: names of the ``3k`` measurement channels;
     ``variables``: names of the ``n_vars`` outputs, ``units`` theirs; ``dt``: frame period [s];
-    ``noise_alpha``/``dropout``: the PMU noise model; ``grid``: the
+    ``noise_alpha``/``dropout``: the PMU noise level and frame-loss probability; ``noise_model``:
+    a named PMU error model on top (``"c37.118"``: a compliant PMU's errors, see
+    :mod:`grid_models.pmu`; None: none); ``grid``: the design model, a
     :class:`grid_models.dynamics.GridModel` (for estimators that need it, else None).
     """
 
@@ -86,6 +88,7 @@ class Problem:
     noise_alpha: float = 0.0
     dropout: float = 0.0
     grid: Any = field(default=None, compare=False, repr=False)
+    noise_model: str | None = None
 
     @property
     def n_channels(self) -> int:
@@ -97,12 +100,13 @@ class Problem:
 
     def to_json(self) -> dict:
         return {"layout": list(self.layout), "channels": list(self.channels), "variables": list(self.variables),
-                "units": list(self.units), "dt": self.dt, "noise_alpha": self.noise_alpha, "dropout": self.dropout}
+                "units": list(self.units), "dt": self.dt, "noise_alpha": self.noise_alpha, "dropout": self.dropout,
+                "noise_model": self.noise_model}
 
     @classmethod
     def from_json(cls, d: dict, grid=None) -> "Problem":
         return cls(tuple(d["layout"]), tuple(d["channels"]), tuple(d["variables"]), tuple(d["units"]), d["dt"],
-                   d.get("noise_alpha", 0.0), d.get("dropout", 0.0), grid)
+                   d.get("noise_alpha", 0.0), d.get("dropout", 0.0), grid, d.get("noise_model"))
 
     def sub_problem(self, layout) -> "Problem":
         """The same problem seen through a subset of the PMUs (for ensembles over clusters)."""
@@ -111,7 +115,7 @@ class Problem:
             raise DsebenchError(f"buses {missing} are not PMU buses of this problem")
         chans = tuple(c for b in layout for c in self.channels[3 * self.layout.index(b): 3 * self.layout.index(b) + 3])
         return Problem(tuple(layout), chans, self.variables, self.units, self.dt, self.noise_alpha, self.dropout,
-                       self.grid)
+                       self.grid, self.noise_model)
 
     def channel_index(self, layout) -> np.ndarray:
         return np.array([3 * self.layout.index(b) + j for b in layout for j in range(3)], dtype=int)
@@ -122,12 +126,13 @@ class Trajectories:
     """Training or validation data: PMU measurements ``Z`` (n, T, 3k) and true states ``X`` (n, T, n_vars).
 
     Each of the n rows is one scenario; estimators must never build a lag window across rows.
-    ``scenarios`` optionally carries each row's :class:`grid_models.simulate.Scenario`.
+    ``events`` optionally carries what the estimator is told of each row's events (an
+    :class:`estimators.events.EventInfo`); never the true scenario.
     """
 
     Z: np.ndarray
     X: np.ndarray
-    scenarios: list | None = None
+    events: list | None = None
 
     def __post_init__(self):
         if self.Z.ndim != 3 or self.X.ndim != 3 or self.Z.shape[:2] != self.X.shape[:2]:
@@ -233,31 +238,42 @@ class Estimator(abc.ABC):
 
     # ---- streaming -------------------------------------------------------------------------------
     @abc.abstractmethod
-    def init_state(self, scenario=None) -> Any:
-        """The state before the first frame. ``scenario`` (a Scenario) may tell event times/topology."""
+    def init_state(self, events=None) -> Any:
+        """The state before the first frame. ``events`` (an :class:`estimators.events.EventInfo`, or
+        None) is all the estimator is told about the scenario: its configuration and, by the cell's
+        event level, the fault (``oracle``), the breaker operations (``breakers``) or nothing."""
 
     @abc.abstractmethod
     def step(self, state, z_t: np.ndarray) -> tuple[Any, np.ndarray]:
         """Consume one frame ``z_t`` (3k,) (NaN allowed); return (new state, x_hat (n_vars,))."""
 
-    def estimate(self, Z: np.ndarray, scenario=None) -> np.ndarray:
+    def estimate(self, Z: np.ndarray, events=None) -> np.ndarray:
         """Estimate a stream: ``Z`` (T, 3k) -> (T, n_vars). Default: loop ``step``."""
         self.check_fitted()
         Z = np.asarray(Z, dtype=float)
-        state = self.init_state(scenario)
+        state = self.init_state(events)
         out = np.empty((Z.shape[0], self.problem_.n_vars))
         for t in range(Z.shape[0]):
             state, out[t] = self.step(state, Z[t])
         return out
 
-    def estimate_many(self, Z: np.ndarray, scenarios=None) -> np.ndarray:
-        """Several independent streams: ``Z`` (n, T, 3k) -> (n, T, n_vars)."""
-        scenarios = scenarios if scenarios is not None else [None] * len(Z)
-        return np.stack([self.estimate(z, s) for z, s in zip(Z, scenarios)])
+    def estimate_many(self, Z: np.ndarray, events=None) -> np.ndarray:
+        """Several independent streams: ``Z`` (n, T, 3k) -> (n, T, n_vars); ``events`` one per stream."""
+        events = events if events is not None else [None] * len(Z)
+        return np.stack([self.estimate(z, e) for z, e in zip(Z, events)])
 
     def failures(self) -> list[dict]:
-        """Failures recorded during the last ``estimate`` calls (divergence, observability), if any."""
+        """Failures recorded during the ``estimate`` calls since fit (divergences), if any."""
         return []
+
+    def reset_failures(self) -> None:
+        """Forget the recorded failures (the harness scores one fitted estimator in several worlds)."""
+        if hasattr(self, "failures_"):
+            self.failures_ = []
+
+    def layout_diagnostics(self) -> dict:
+        """Facts about the PMU layout the estimator found in fit (e.g. observability), for the tables."""
+        return {}
 
     # ---- persistence -----------------------------------------------------------------------------
     def _fitted_arrays(self) -> dict[str, np.ndarray]:

@@ -67,14 +67,14 @@ class Ensemble(Estimator):
         for i, (m, lay) in enumerate(zip(self.members, self._layouts(problem))):
             sub = problem.sub_problem(lay)
             idx = problem.channel_index(lay)
-            tr = None if train is None else type(train)(train.Z[:, :, idx], train.X, train.scenarios)
-            va = None if val is None else type(val)(val.Z[:, :, idx], val.X, val.scenarios)
+            tr = None if train is None else type(train)(train.Z[:, :, idx], train.X, train.events)
+            va = None if val is None else type(val)(val.Z[:, :, idx], val.X, val.events)
             self.fitted_members_.append(m.clone().fit(sub, tr, va, seed=seed + i))
             self.channel_index_.append(idx)
 
-    def init_state(self, scenario=None):
+    def init_state(self, events=None):
         self.check_fitted()
-        return [m.init_state(scenario) for m in self.fitted_members_]
+        return [m.init_state(events) for m in self.fitted_members_]
 
     def step(self, state, z_t):
         z_t = np.asarray(z_t, dtype=float)
@@ -85,20 +85,24 @@ class Ensemble(Estimator):
             outs.append(x)
         return new, np.mean(outs, axis=0)
 
-    def estimate(self, Z, scenario=None):
+    def estimate(self, Z, events=None):
         self.check_fitted()
         Z = np.asarray(Z, dtype=float)
-        return np.mean([m.estimate(Z[:, idx], scenario)
+        return np.mean([m.estimate(Z[:, idx], events)
                         for m, idx in zip(self.fitted_members_, self.channel_index_)], axis=0)
 
-    def estimate_many(self, Z, scenarios=None):
+    def estimate_many(self, Z, events=None):
         self.check_fitted()
         Z = np.asarray(Z, dtype=float)
-        return np.mean([m.estimate_many(Z[:, :, idx], scenarios)
+        return np.mean([m.estimate_many(Z[:, :, idx], events)
                         for m, idx in zip(self.fitted_members_, self.channel_index_)], axis=0)
 
     def failures(self):
         return [f for m in getattr(self, "fitted_members_", []) for f in m.failures()]
+
+    def reset_failures(self):
+        for m in getattr(self, "fitted_members_", []):
+            m.reset_failures()
 
     def _save_extra(self, directory):
         for i, m in enumerate(self.fitted_members_):

@@ -56,6 +56,7 @@ from scipy.stats import chi2
 from grid_models.dynamics import GridModel, Topology
 
 from .base import GRID_MODEL, Estimator, check_rules, in_range
+from .events import as_event_info
 from .kalman_core import (BatchUKF, CovarianceError, ekf_predict, ekf_update, make_ekf, make_points, nis,
                           repair_covariance)
 from .observability import analyse, perturbed_model
@@ -77,6 +78,19 @@ GATE = 6.0
 V_MIN_ANGLE = 0.1
 NIS_WINDOW = 25
 NIS_FACTOR = 100.0
+#: disturbance rules (events not told; see the module docstring): the chi-square test's false-alarm
+#: probability per frame and its factor (the filter's NIS is not calibrated to 1 under model error
+#: and noise of unknown spread; a fault's innovations are 10^2 to 10^4 times the noise), the process-noise
+#: inflation of a disturbed frame (in standard deviations of Q), the longest disturbance (frames),
+#: the re-anchoring (in initial standard deviations), and the frames after it that take Huber-weighted
+#: updates (constant HUBER_C) in place of the gate
+DIST_P = 1e-4
+DIST_FACTOR = 10.0
+DIST_Q = 10.0
+DIST_MAX_FRAMES = 15
+REANCHOR = 1.0
+RECOVER_FRAMES = 10
+HUBER_C = 1.345
 
 
 def _wrap_deg(a):
@@ -90,13 +104,13 @@ def _wrap_rad(a):
 class GridProcess:
     """The filter's process and measurement functions for one scenario (batched over rows of y)."""
 
-    def __init__(self, model: GridModel, layout, dt, substeps, pmu_tf, scenario, topology_known):
+    def __init__(self, model: GridModel, layout, dt, substeps, pmu_tf, events=None):
+        """``events``: the :class:`estimators.events.EventInfo` the filter is told (None: no event,
+        the intact configuration); the filter models exactly the topologies it lists."""
+        events = as_event_info(events)
         self.m = model
-        self.op = model.operating_point(scenario.outages if scenario is not None else ())
-        if scenario is not None and topology_known:
-            segs = scenario.segments()
-        else:
-            segs = [(0.0, Topology())]
+        self.op = model.operating_point(events.outages if events is not None else ())
+        segs = events.segments() if events is not None else [(0.0, Topology())]
         self.seg_t = np.array([t for t, _ in segs])
         self.ctx = [model.context([(self.op, topo)]) for _, topo in segs]
         self.cols = np.array([model.bus_pos[int(b)] for b in layout])
@@ -271,23 +285,23 @@ class _KalmanBase(Estimator):
 
     needs = frozenset({GRID_MODEL})  # training data, when given, only set the typical signal spread in R
 
-    def __init__(self, model_error=0.0, model_seed=0, topology_known=True, substeps=2, q_scale=1.0,
-                 pmu_tf=0.05):
+    def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05,
+                 disturbance_handling=True):
         self.model_error = model_error
         self.model_seed = model_seed
-        self.topology_known = topology_known
         self.substeps = substeps
         self.q_scale = q_scale
         self.pmu_tf = pmu_tf
+        self.disturbance_handling = disturbance_handling
 
     def _rules(self):
         return [
             ("model_error", in_range(self.model_error, 0, 1, high_open=True), "a number in [0, 1)"),
             ("model_seed", in_range(self.model_seed, 0, integer=True), "an integer >= 0"),
-            ("topology_known", isinstance(self.topology_known, (bool, np.bool_)), "true or false"),
             ("substeps", in_range(self.substeps, 1, integer=True), "an integer >= 1"),
             ("q_scale", in_range(self.q_scale, 0, low_open=True), "a number > 0"),
             ("pmu_tf", in_range(self.pmu_tf, 0, low_open=True), "a time constant > 0 [s]"),
+            ("disturbance_handling", isinstance(self.disturbance_handling, (bool, np.bool_)), "true or false"),
         ]
 
     def check_params(self):
@@ -303,17 +317,26 @@ class _KalmanBase(Estimator):
         self.layout_ = layout
         self.dt_ = float(problem.dt)
         inflate = 1.0 + 20.0 * float(self.model_error)
-        proc = GridProcess(m, layout, self.dt_, self.substeps, self.pmu_tf, None, True)
+        proc = GridProcess(m, layout, self.dt_, self.substeps, self.pmu_tf)
         kinds = proc.kinds()
         self.q_ = np.array([Q_BASE[k] for k in kinds]) * self.q_scale * inflate
         self.p0_ = np.array([P0_BASE[k] for k in kinds]) * inflate
         s_ref = self._signal_spread(problem, train, proc)
         floor = np.array([R_FLOOR[c.split("_")[0]] for c in problem.channels])
-        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2)
+        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2 + self._error_model_sigma(problem) ** 2)
         self.observability_ = analyse(m, layout, dt=self.dt_, substeps=self.substeps, pmu_tf=self.pmu_tf,
                                       r_std=self.r_)
         self._outputs_map(problem)
         self.failures_ = []
+
+    @staticmethod
+    def _error_model_sigma(problem):
+        """The per-channel error of the PMUs' named error model (a compliant PMU's datasheet), else 0."""
+        if not problem.noise_model:
+            return np.zeros(problem.n_channels)
+        from grid_models.pmu import c37_118_sigma
+
+        return c37_118_sigma(problem.channels, f_nominal_hz=problem.grid.case.frequency_hz)
 
     def _signal_spread(self, problem, train, proc):
         """Typical std of each channel over a fault trajectory (train data, else own-model faults)."""
@@ -361,16 +384,21 @@ class _KalmanBase(Estimator):
             return f"{self.name} needs the grid model"
         return None
 
+    def layout_diagnostics(self):
+        """The layout's linearised observability (rank, state size, condition number, verdict)."""
+        o = self.observability_
+        return {"obs_rank": int(o["rank"]), "obs_n": int(o["n"]), "obs_cond": float(o["condition_number"]),
+                "obs_verdict": o["verdict"]}
+
     # ---- streaming --------------------------------------------------------------------------------
-    def init_state(self, scenario=None):
-        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, scenario,
-                           self.topology_known)
-        st = {"proc": proc, "k": 0, "t": 0.0, "y": proc.y0(), "P": np.diag(self.p0_**2), "nis": [],
-              "failure": None, "theta_out": None, "zf": None, "filter": self._new_filter(proc)}
-        if self.observability_["verdict"] == "unobservable":
-            self._record({"kind": "observability", "t": 0.0, "verdict": self.observability_["verdict"],
-                          "rank": self.observability_["rank"], "n": self.observability_["n"]})
-        return st
+    def init_state(self, events=None):
+        events = as_event_info(events)
+        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events)
+        # the disturbance rules run when the filter is not told the fault (events breakers or none)
+        handling = bool(self.disturbance_handling) and not (events is not None and events.knows_fault)
+        return {"proc": proc, "k": 0, "t": 0.0, "y": proc.y0(), "P": np.diag(self.p0_**2), "nis": [],
+                "failure": None, "theta_out": None, "zf": None, "filter": self._new_filter(proc),
+                "handling": handling, "disturbed": 0, "n_disturbed": 0, "n_reanchored": 0, "recovering": 0}
 
     def _record(self, failure):
         if not hasattr(self, "failures_"):
@@ -393,10 +421,14 @@ class _KalmanBase(Estimator):
                 st["y"] = self._align_angles(proc, st["y"], z)
             else:
                 st["y"], st["P"] = self._predict(st, proc, t - self.dt_, t)
+                if st["handling"] and np.any((proc.seg_t > t - self.dt_ + EPS_T) & (proc.seg_t <= t + EPS_T)):
+                    self._reanchor(st)  # a breaker operation in this frame: the topology just changed
             keep = self._usable_channels(z)
             if keep.size:
-                st["y"], st["P"], value = self._update(st, proc, z, keep, t)
-                st["nis"] = (st["nis"] + [value / keep.size])[-NIS_WINDOW:]
+                st["y"], st["P"], value, disturbed = self._update(st, proc, z, keep, t)
+                self._track_disturbance(st, disturbed)
+                if not disturbed:  # the divergence watch judges the frames the model should explain
+                    st["nis"] = (st["nis"] + [value / keep.size])[-NIS_WINDOW:]
             st["P"] = repair_covariance(st["P"])
             why = self._diverged(st)
         except (CovarianceError, np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
@@ -409,6 +441,50 @@ class _KalmanBase(Estimator):
         out = self._outputs(st, proc, t)
         st["k"] += 1
         return st, out
+
+    # ---- the disturbance rules (events not told): detect, inflate, robustify, re-anchor ---------------
+    def _is_disturbed(self, st, d2, m):
+        """The chi-square test of one frame's innovations: d2 = nu' S^-1 nu over its m channels above
+        DIST_FACTOR times the (1 - DIST_P) point of chi2(m). Only while handling, and for at most
+        DIST_MAX_FRAMES frames in a row: longer than any fault stays on, a disturbance is a lasting
+        model error, which the divergence watch must judge instead."""
+        return (st["handling"] and st["k"] > 0 and st["disturbed"] < DIST_MAX_FRAMES
+                and d2 > DIST_FACTOR * chi2.ppf(1.0 - DIST_P, m))
+
+    def _track_disturbance(self, st, disturbed):
+        if disturbed:
+            st["disturbed"] += 1
+            st["n_disturbed"] += 1
+        elif st["disturbed"]:  # the disturbance is over (the fault cleared): re-anchor on the measurements
+            self._reanchor(st)
+            st["disturbed"] = 0
+        elif st["recovering"]:
+            st["recovering"] -= 1
+
+    def _reanchor(self, st):
+        """Widen the covariance by the initial uncertainty, so that the next updates pull the state
+        onto what the PMUs see after a fault the model did not know of; those updates are
+        Huber-weighted (a state far off would have every channel gated out)."""
+        st["P"] = st["P"] + np.diag((REANCHOR * self.p0_) ** 2)
+        st["n_reanchored"] += 1
+        st["recovering"] = RECOVER_FRAMES
+
+    def _q_disturbance(self):
+        """The process noise of a disturbed frame: DIST_Q times Q's, and for each rotor speed at least
+        the most a fault can change it in one frame, dt / (2H) (all of a machine's rated electrical
+        power lost, from the filter's own model: a rule of the model, not of the truth)."""
+        q = DIST_Q * self.q_
+        sl = self.filter_model_.sl["omega"]
+        q[sl] = np.maximum(q[sl], self.dt_ / (2.0 * self.filter_model_.H))
+        return np.diag(q**2)
+
+    @staticmethod
+    def _huber_r2(r2, nu, s_diag):
+        """Huber's weights on the standardised innovations, as inflated variances: a channel more than
+        HUBER_C standard deviations off is weighted by HUBER_C / |r| (R_ii / w_i), the rest fully."""
+        r = np.abs(nu) / np.sqrt(s_diag)
+        w = np.minimum(1.0, HUBER_C / np.maximum(r, 1e-300))
+        return r2 / w
 
     @staticmethod
     def _usable_channels(z):
@@ -521,18 +597,29 @@ class EKF(_KalmanBase):
         H_all = proc.jacobian_measure(y, t)
         h_all = proc.measure(y[None], t)[0]
         r2 = self.r_**2
-        # innovation gate: a channel more than GATE standard deviations off its prediction is an
-        # outlier for a linearised filter (it would pull the state far outside the linear range)
         res = z - h_all
         res[1::3] = _wrap_deg(res[1::3])
         Hk = H_all[keep]
         PHT = P @ Hk.T
         S_all = Hk @ PHT + np.diag(r2[keep])
         consistency = nis(res[keep], S_all)  # over every usable channel, gated or not: divergence watch
-        inside = res[keep] ** 2 <= GATE**2 * np.diag(S_all)
-        keep = keep[inside]
+        disturbed = self._is_disturbed(st, consistency, keep.size)
+        r2k = r2[keep]
+        if disturbed:
+            # a disturbance the model does not know of (a fault on): these measurements come from a
+            # network the model does not have; predict only, with more process noise
+            return y, P + self._q_disturbance(), consistency, True
+        if st["recovering"]:
+            # just re-anchored: Huber-weighted channels in place of the gate, which would drop them all
+            r2k = self._huber_r2(r2k, res[keep], np.diag(S_all))
+            inside = np.ones(keep.size, bool)
+        else:
+            # innovation gate: a channel more than GATE standard deviations off its prediction is an
+            # outlier for a linearised filter (it would pull the state far outside the linear range)
+            inside = res[keep] ** 2 <= GATE**2 * np.diag(S_all)
+        keep, r2k = keep[inside], r2k[inside]
         if keep.size == 0:
-            return y, P, consistency
+            return y, P, consistency, disturbed
         H, hx = H_all[keep], h_all[keep]
         kf.x, kf.P = y.copy(), P.copy()
         theta_rows = (keep % 3) == 1
@@ -542,8 +629,8 @@ class EKF(_KalmanBase):
             r[theta_rows] = _wrap_deg(r[theta_rows])
             return r
 
-        ekf_update(kf, z[keep], H, hx, np.diag(r2[keep]), residual=residual, PHT=PHT[:, inside])
-        return kf.x.copy(), kf.P.copy(), consistency
+        ekf_update(kf, z[keep], H, hx, np.diag(r2k), residual=residual, PHT=PHT[:, inside])
+        return kf.x.copy(), kf.P.copy(), consistency, disturbed
 
 
 class UKF(_KalmanBase):
@@ -555,12 +642,12 @@ class UKF(_KalmanBase):
 
     name = "ukf"
 
-    def __init__(self, model_error=0.0, model_seed=0, topology_known=True, substeps=1, q_scale=1.0,
-                 pmu_tf=0.05, alpha=1e-3, beta=2.0, kappa=0.0):
+    def __init__(self, model_error=0.0, model_seed=0, substeps=1, q_scale=1.0, pmu_tf=0.05,
+                 disturbance_handling=True, alpha=1e-3, beta=2.0, kappa=0.0):
         # one RK4 step per 20 ms frame is stable for this model (|h lambda| <= 1.7) and, propagating
         # 2n + 1 sigma points, halves the UKF's cost at no loss of accuracy (bench/perf/kalman.py);
         # the EKF keeps two: its linearisation diverged on a one-step process in tests
-        super().__init__(model_error, model_seed, topology_known, substeps, q_scale, pmu_tf)
+        super().__init__(model_error, model_seed, substeps, q_scale, pmu_tf, disturbance_handling)
         self.alpha = alpha
         self.beta = beta
         self.kappa = kappa
@@ -600,6 +687,24 @@ class UKF(_KalmanBase):
         if st["k"] == 0:  # no predict yet: sigma points around the prior
             kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
         kf.theta_mask["theta"] = (keep % 3) == 1
-        R = np.diag(self.r_**2)
-        kf.update_subset(z, R, keep, lambda s: proc.measure(s, t))
-        return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S)
+        r2 = self.r_**2
+        if st["handling"] and st["k"] > 0:
+            nu, S = self._innovation(kf, proc, z, keep, t, r2)
+            d2 = nis(nu, S)
+            if self._is_disturbed(st, d2, keep.size):  # a fault the model does not know of: predict only
+                return kf.x.copy(), kf.P + self._q_disturbance(), d2, True
+            if st["recovering"]:  # just re-anchored: Huber-weighted channels
+                r2 = r2.copy()
+                r2[keep] = self._huber_r2(r2[keep], nu, np.diag(S))
+        kf.update_subset(z, np.diag(r2), keep, lambda s: proc.measure(s, t))
+        return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S), False
+
+    @staticmethod
+    def _innovation(kf, proc, z, keep, t, r2):
+        """The innovation nu and its covariance S of the channels ``keep``, before the update."""
+        sig_h = proc.measure(kf.sigmas_f, t)[:, keep]
+        zp, S = kf._ut(sig_h, kf.Wm, kf.Wc, np.diag(r2[keep]))
+        nu = np.asarray(z[keep], dtype=float) - zp
+        theta = (keep % 3) == 1
+        nu[theta] = _wrap_deg(nu[theta])
+        return nu, S

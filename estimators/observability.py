@@ -40,7 +40,7 @@ def analyse(model: GridModel, layout, *, dt: float = 0.02, substeps: int = 2, pm
     """Rank, condition number and verdict of the layout's observability; see the module docstring."""
     from .kalman import P0_BASE, R_FLOOR, GridProcess
 
-    proc = GridProcess(model, layout, dt, substeps, pmu_tf, None, True)
+    proc = GridProcess(model, layout, dt, substeps, pmu_tf)
     y = proc.y0()
     n = proc.n
     m = 3 * len(proc.cols)

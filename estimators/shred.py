@@ -378,7 +378,7 @@ class SHRED(Estimator):
     def _decode(self, coeffs: np.ndarray) -> np.ndarray:
         return self.x_mean_ + (coeffs @ self.basis_.T) * self.x_std_
 
-    def init_state(self, scenario=None):
+    def init_state(self, events=None):
         self.check_fitted()
         return {"window": None, "last": self.z_mean_.copy(), "kernel": self._streaming_kernel()}
 
@@ -411,10 +411,10 @@ class SHRED(Estimator):
         coeffs = state["kernel"](win).astype(np.float64)
         return {"window": win, "last": z, "kernel": state["kernel"]}, self._decode(coeffs)
 
-    def estimate(self, Z, scenario=None):
+    def estimate(self, Z, events=None):
         return self.estimate_many(np.asarray(Z)[None])[0]
 
-    def estimate_many(self, Z, scenarios=None, batch: int = 4096):
+    def estimate_many(self, Z, events=None, batch: int = 4096):
         """All windows of all streams in large batches (the same numbers as the step loop)."""
         torch = _torch()
         self.check_fitted()

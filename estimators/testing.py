@@ -44,6 +44,8 @@ def check_data() -> CheckData:
     from grid_models.pmu import channel_names, measure
     from grid_models.simulate import Scenario, simulate, variable_table
 
+    from .events import EventInfo
+
     model = GridModel(load_case("ieee39"))
     rng = np.random.default_rng(0)
     lines = ["16-17", "4-5", "26-27", "21-22", "2-3", "6-7", "13-14", "17-18", "23-24", "28-29"]
@@ -58,8 +60,10 @@ def check_data() -> CheckData:
     problem = Problem(layout, tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
                       grid=model)
 
+    told = [EventInfo.from_scenario(s, "oracle") for s in scen]
+
     def part(a, b):
-        return Trajectories(Z[a:b], X[a:b], scen[a:b])
+        return Trajectories(Z[a:b], X[a:b], told[a:b])
 
     return CheckData(problem, part(0, 6), part(6, 8), part(8, 10))
 
@@ -69,7 +73,7 @@ def _fit(est: Estimator, data: CheckData, seed: int = 0) -> Estimator:
 
 
 def _stream(data: CheckData, k: int = 0):
-    return data.test.Z[k], data.test.scenarios[k]
+    return data.test.Z[k], data.test.events[k]
 
 
 # ---- the checks ------------------------------------------------------------------------------
@@ -142,7 +146,7 @@ def check_step_loop_equals_estimate(est, data):
     batch = e.estimate(z, sc)
     scale = np.abs(batch).max(axis=0) + 1e-9
     assert np.max(np.abs(looped - batch) / scale) < 1e-5, "estimate differs from the step loop"
-    many = e.estimate_many(data.test.Z, data.test.scenarios)
+    many = e.estimate_many(data.test.Z, data.test.events)
     assert np.max(np.abs(many[0] - batch) / scale) < 1e-5, "estimate_many differs from estimate"
 
 

@@ -434,10 +434,12 @@ class Dataset:
             raise DsebenchError(f"unknown split {name!r} (train, val, test)")
         return np.flatnonzero(self.scenarios["split"].to_numpy() == name)
 
-    def measurements(self, buses, pmu: PMUModel = PMUModel(), *, seed: int = 0, index=None):
+    def measurements(self, buses, pmu: PMUModel = PMUModel(), *, seed: int = 0, index=None,
+                     f_nominal_hz: float = 60.0):
         """PMU measurements (n, T', 3k) and noise std (n, 3k) for the scenarios in ``index`` (default all)."""
         X = self.X if index is None else self.X[index]
-        return measure(X, self.variable_names, buses, pmu, seed=seed, dataset_rate=self.rate)
+        return measure(X, self.variable_names, buses, pmu, seed=seed, dataset_rate=self.rate,
+                       f_nominal_hz=f_nominal_hz)
 
 
 def load_dataset(path, verify: bool = True) -> Dataset:

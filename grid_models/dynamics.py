@@ -168,25 +168,46 @@ class GridModel:
     case : GridCase
         Every in-service generator needs a GENROU record; IEEET1 and TGOV1 are optional
         (without them field voltage / mechanical power stay constant).
-    load_model : ``"impedance"`` or a (z, i, p) tuple of fractions summing to 1 (ZIP)
+    load_model : ``"impedance"``, a (z, i, p) tuple of fractions summing to 1 (ZIP), or an
+        (n_bus, 3) array of such fractions, one row per bus in the order of ``case.buses``
         Loads are constant impedance unless a ZIP split is given; the constant-power part
-        turns into constant impedance below ``zip_vmin`` p.u. (as ANDES and PSS/E do).
+        turns into constant impedance below ``zip_vmin`` p.u. (as ANDES and PSS/E do). A per-bus
+        split (the mismatch worlds of :mod:`grid_models.worlds`) applies row b to the loads of
+        bus b; rows of buses without load are ignored. ``zip`` is then a tuple of per-bus tuples
+        (so ``GridModel(case, load_model=model.zip)`` rebuilds it) and ``zip_bus`` the array.
     """
 
     def __init__(self, case: GridCase, load_model="impedance", zip_vmin: float = 0.7):
         self.case = case
         self.base_mva = case.base_mva
         self.omega_b = 2 * np.pi * case.frequency_hz
-        if load_model == "impedance":
+        self.bus_pos = case.bus_index()
+        self.n_bus = len(case.buses)
+        self.zip_bus = None  # (n_bus, 3) with a per-bus split, else None
+        if isinstance(load_model, str) and load_model == "impedance":
             self.zip = (1.0, 0.0, 0.0)
+        elif np.ndim(load_model) == 2:
+            shares = np.array(load_model, dtype=float)
+            if shares.shape != (self.n_bus, 3):
+                raise DsebenchError(f"a per-bus ZIP split must have shape ({self.n_bus}, 3) (one row per bus), "
+                                    f"got {shares.shape}")
+            bad = np.flatnonzero(~np.isfinite(shares).all(axis=1) | (shares.min(axis=1) < 0)
+                                 | (np.abs(shares.sum(axis=1) - 1.0) > 1e-9))
+            if bad.size:
+                b = case.buses[int(bad[0])].number
+                raise DsebenchError(f"ZIP load fractions {tuple(shares[bad[0]])} of bus {b} must be >= 0 "
+                                    "and sum to 1")
+            self.zip_bus = shares
+            self.zip = tuple(tuple(float(v) for v in row) for row in shares)
         else:
             z, i, p = (float(v) for v in load_model)
             if min(z, i, p) < 0 or abs(z + i + p - 1.0) > 1e-9:
                 raise DsebenchError(f"ZIP load fractions {load_model} must be >= 0 and sum to 1")
             self.zip = (z, i, p)
+        # constant impedance everywhere: the network is linear, no ZIP sweeps
+        self._linear_loads = (self.zip == (1.0, 0.0, 0.0) if self.zip_bus is None
+                              else bool(np.all(self.zip_bus == (1.0, 0.0, 0.0))))
         self.zip_vmin = zip_vmin
-        self.bus_pos = case.bus_index()
-        self.n_bus = len(case.buses)
         self.gens = [g for g in case.generators if g.in_service]
         self.n_gen = len(self.gens)
         self.gen_names = [g.name for g in self.gens]
@@ -354,7 +375,7 @@ class GridModel:
             if ld.in_service:
                 s_load[pos[ld.bus]] += complex(ld.p_mw, ld.q_mvar) / base
         vabs = np.abs(v0)
-        zf, if_, pf_ = self.zip
+        zf, if_, pf_ = self.zip if self.zip_bus is None else self.zip_bus.T
         y_load = zf * np.conj(s_load) / vabs**2
         load_i = if_ * s_load  # constant-current part: S = load_i * |V|/|V0|
         load_p = pf_ * s_load
@@ -419,7 +440,7 @@ class GridModel:
         return Context(
             m_gen=np.stack([n.m_gen for n in nets]),
             m_bus=np.stack([n.m_bus for n in nets]),
-            z_bus=np.stack([n.z_bus for n in nets]) if self.zip != (1.0, 0.0, 0.0) else None,
+            z_bus=np.stack([n.z_bus for n in nets]) if not self._linear_loads else None,
             vref=np.stack([o.vref for o in ops]),
             p0=np.stack([o.p0 for o in ops]),
             efd0=np.stack([o.efd0 for o in ops]),

@@ -30,7 +30,7 @@ label = "EKF"
 [sweep]
 layout = ["A8", "16,39"]
 noise = [0.0]
-model_error = [0.0, 0.05]
+mismatch = [0.0, 0.05]
 seeds = [0]
 """
 
@@ -62,7 +62,20 @@ def test_shipped_suites_load():
     ("[dataset]\npreset='huge'\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\n", "key 'dataset.preset'"),
     ("[dataset]\n[[estimators]]\nname='nope'\n[sweep]\nlayout=['A8']\n", "key 'estimators[0].name': unknown estimator"),
     ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8','Q7']\n", "key 'sweep.layout[1]'"),
-    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nnoise=['x']\n", "key 'sweep.noise'"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nnoise=['x']\n",
+     "key 'sweep.noise[0]': noise 'x' is not allowed"),
+    # the worlds and what estimators are told
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nmismatch=[0.0, 1.0]\n",
+     "key 'sweep.mismatch[1]': mismatch 1.0 must be a fraction in [0, 1)"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nmismatch=[-0.1]\n", "key 'sweep.mismatch[0]'"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nevents=['oracle', 'scada']\n",
+     "key 'sweep.events[1]': unknown events level 'scada' (allowed: oracle, breakers, none)"),
+    ("[dataset]\n[evaluation]\nbreaker_delay=-1\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\n",
+     "key 'evaluation.breaker_delay'"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\ntopology_known=[false]\n",
+     "key 'sweep.topology_known': this axis was retired; use events"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\nmodel_error=[0.05]\n",
+     "key 'sweep.model_error': this axis was retired; use mismatch"),
     ("[dataset]\n[[estimators]]\nname='sdn'\n[sweep]\nlayout=['A8']\ndropout=[1.5]\n", "key 'sweep.dropout'"),
     ("[dataset\n", "not valid TOML"),
     # estimator hyperparameters: checked when the suite loads, not in every cell after the dataset
@@ -91,14 +104,15 @@ def test_suite_errors_name_the_key(tmp_path, text, message):
         load_suite(str(p))
 
 
-def test_cells_collapse_unused_axes(tmp_path):
+def test_cells_share_one_fit_per_fit_point(tmp_path):
     cells = load_suite(str(_suite(tmp_path))).cells()
     sdn = [c for c in cells if c.estimator.name == "sdn"]
-    ekf = [c for c in cells if c.estimator.name == "ekf"]
-    assert len(sdn) == 2 and {c.model_error for c in sdn} == {0.0}  # model error means nothing to SDN
-    assert len(ekf) == 4
+    assert len(sdn) == 4 and {c.mismatch for c in sdn} == {0.0, 0.05}  # every estimator meets the grid
+    fits = {c.fit_key("h", "v") for c in sdn}
+    assert len(fits) == 2  # one fit per layout, scored in both worlds
     keys = {c.key("h", "v") for c in cells}
     assert len(keys) == len(cells)
+    assert cells[0].key("h", "v", {"test_scenarios": 1}) != cells[0].key("h", "v", {"test_scenarios": 2})
 
 
 def _break_fit(monkeypatch, label):
@@ -120,23 +134,24 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     suite = _suite(tmp_path, extra='[[estimators]]\nname = "sdn"\nlabel = "broken"\nparams = { epochs = 1 }\n')
     _break_fit(monkeypatch, "broken")
     out, lb = tmp_path / "res", tmp_path / "lb"
-    real = runner.run_cell
+    real = runner.run_group
     calls = []
 
-    def flaky(cell, *a):
-        calls.append(cell.identity())
-        if len(calls) == 3:
+    def flaky(cells, *a):
+        calls.extend(c.identity() for c in cells)
+        if len(calls) > 2:
             raise KeyboardInterrupt
-        return real(cell, *a)
+        return real(cells, *a)
 
-    monkeypatch.setattr(runner, "run_cell", flaky)
+    monkeypatch.setattr(runner, "run_group", flaky)
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--json"]) == 130
-    assert len(list((out / "cells").glob("*.json"))) == 2  # finished cells were kept
+    assert len(list((out / "cells").glob("*.json"))) == 2  # the finished fit's two worlds were kept
     calls.clear()
-    monkeypatch.setattr(runner, "run_cell", lambda cell, *a: calls.append(cell.identity()) or real(cell, *a))
+    monkeypatch.setattr(runner, "run_group", lambda cells, *a: calls.extend(c.identity() for c in cells)
+                        or real(cells, *a))
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--resume", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["cells"] == 8 and summary["errors"] == 2 and len(calls) == 6  # only the missing cells ran
+    assert summary["cells"] == 12 and summary["errors"] == 4 and len(calls) == 10  # only the missing cells ran
     calls.clear()
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--json"]) == 0
     assert calls == []  # a second run finds every cell done
@@ -148,17 +163,20 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert set(ok["estimator"]) == {"SDN", "EKF"} and (ok["l2rel"] > 0).all()
     broken = df[df["estimator"] == "broken"]
     assert (broken["status"] == "error").all() and broken["error"].str.contains("bogus").all()
-    for col in ("fit_s", "latency_p50_ms", "latency_p99_ms", "diverged", "observability_failures", "env_commit",
-                "env_version_torch", "seed", "dataset_hash", "l2rel_dx", "l2rel_theta"):
+    for col in ("fit_s", "latency_p50_ms", "latency_p99_ms", "diverged", "lost_track", "recover_median_s",
+                "obs_verdict", "env_commit", "env_version_torch", "seed", "dataset_hash", "l2rel_dx", "l2rel_theta",
+                "mismatch", "events", "world_hash"):
         assert col in df.columns
+    assert df.loc[df["mismatch"] > 0, "world_hash"].str.len().min() > 0
     md = (lb / "tiny.md").read_text()
     for heading in ("## Mean ℓ2,rel [%]", "## Mean ℓ2,rel of Δx [%]", "per variable class",
-                    "Observability failures and divergences", "Per-step latency", "Reproduce: `dsebench run"):
+                    "Failures: divergences, lost tracks", "Observability of each layout", "Per-step latency",
+                    "grid ≠ design model (mismatch 0.05)", "the paper's world", "Reproduce: `dsebench run"):
         assert heading in md
     assert (lb / "tiny-heatmap.png").exists() and (lb / "tiny-reconstruction.png").exists()
 
     # report rebuilds from stored results without running anything
-    monkeypatch.setattr(runner, "run_cell", lambda *a: pytest.fail("report must not run cells"))
+    monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("report must not run cells"))
     (lb / "tiny.md").unlink()
     assert main(["report", str(out), "--leaderboards", str(lb)]) == 0
     again = (lb / "tiny.md").read_text()
@@ -186,7 +204,7 @@ def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, m
 
 def test_a_wrong_hyperparameter_stops_the_run_before_any_cell(tmp_path, monkeypatch, capsys):
     suite = _suite(tmp_path, extra='[[estimators]]\nname = "shred"\nparams = { lr_schedule = "linear" }\n')
-    monkeypatch.setattr(runner, "run_cell", lambda *a: pytest.fail("no cell may run"))
+    monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("no cell may run"))
     out = tmp_path / "out"
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json"]) == 2
     err = capsys.readouterr().err
@@ -197,7 +215,8 @@ def test_a_wrong_hyperparameter_stops_the_run_before_any_cell(tmp_path, monkeypa
 def test_only_selects_cells(tmp_path):
     cells = load_suite(str(_suite(tmp_path))).cells()
     assert len(runner.select(cells, "estimator=EKF,layout=A8")) == 2
-    assert len(runner.select(cells, "estimator=sdn")) == 2
+    assert len(runner.select(cells, "estimator=sdn")) == 4
+    assert len(runner.select(cells, "estimator=sdn,mismatch=0.05")) == 2
     with pytest.raises(Exception, match="selects no cell"):
         runner.select(cells, "layout=B9")
     with pytest.raises(Exception, match="unknown key"):
@@ -216,7 +235,7 @@ def test_dask_gives_the_same_results_as_local(tmp_path):
 
 def test_compare_gates_on_regressions(tmp_path):
     base = {"estimator": ["SHRED", "SDN"], "layout": ["A8", "A8"], "noise": [0.0, 0.0], "dropout": [0.0, 0.0],
-            "model_error": [0.0, 0.0], "topology_known": [True, True], "seed": [0, 0], "status": ["ok", "ok"],
+            "mismatch": [0.0, 0.0], "events": ["oracle", "oracle"], "seed": [0, 0], "status": ["ok", "ok"],
             "l2rel": [2.0, 3.0], "latency_p50_ms": [0.3, 0.1]}
     old = pd.DataFrame(base)
     new = old.copy()
@@ -235,12 +254,12 @@ def test_compare_gates_on_regressions(tmp_path):
 
 def test_compare_names_the_sweep_point_and_handles_a_zero_baseline():
     ident = {"estimator": ["EKF", "EKF"], "layout": ["A5", "A5"], "noise": [0.0, 0.0], "dropout": [0.0, 0.1],
-             "model_error": [0.05, 0.05], "topology_known": [False, True], "seed": [0, 1], "status": ["ok", "ok"]}
+             "mismatch": [0.05, 0.05], "events": ["breakers", "oracle"], "seed": [0, 1], "status": ["ok", "ok"]}
     old = pd.DataFrame({**ident, "diverged": [0.0, 2.0]})
     new = pd.DataFrame({**ident, "diverged": [1.0, 2.0]})
     table, bad = compare(old, new, parse_rules("diverged:+10%"))
-    assert bad == ["diverged of EKF on A5 (α=0, model error 0.05, topology unknown, seed 0) rose by inf % "
+    assert bad == ["diverged of EKF on A5 (α=0, mismatch 0.05, events breakers, seed 0) rose by inf % "
                    "(0 -> 1), above +10 %"]
-    assert "α=0, dropout 0.1, model error 0.05, seed 1" in table and "+inf %" in table
+    assert "α=0, dropout 0.1, mismatch 0.05, seed 1" in table and "+inf %" in table
     assert relative_change(0.0, 0.0) == 0.0 and relative_change(0.0, -1.0) == -float("inf")
     assert relative_change(2.0, 1.0) == -50.0

@@ -105,7 +105,7 @@ def test_in_range_refuses_bools_strings_and_nan():
 
 
 @pytest.mark.parametrize("est, param", [
-    (EKF(substeps=0), "substeps"), (UKF(alpha=2.0), "alpha"), (EKF(topology_known="yes"), "topology_known"),
+    (EKF(substeps=0), "substeps"), (UKF(alpha=2.0), "alpha"), (EKF(disturbance_handling="yes"), "disturbance_handling"),
     (Ensemble(members=[]), "members"), (Ensemble(members=[SDN(lr=-1.0)]), "members[0].params.lr"),
     (Ensemble(members=[SDN(), SDN()], layouts=[[16]]), "layouts"),
 ])

@@ -6,6 +6,7 @@ from filterpy.kalman import KalmanFilter
 
 from bench.metrics import summary
 from estimators.base import Problem
+from estimators.events import EventInfo
 from estimators.kalman import EKF, UKF, GridProcess
 from estimators.kalman_core import BatchUKF, ekf_predict, ekf_update, guarded_sqrt, make_ekf, make_points
 from estimators.observability import analyse
@@ -62,7 +63,7 @@ def test_guarded_sqrt_survives_near_singular_covariance():
 @pytest.fixture(scope="module")
 def proc():
     d = check_data()
-    return GridProcess(d.problem.grid, (16, 39), 0.02, 2, 0.05, d.test.scenarios[0], True)
+    return GridProcess(d.problem.grid, (16, 39), 0.02, 2, 0.05, d.test.events[0])
 
 
 def test_jacobians_forward_central_and_propagation_agree(proc):
@@ -129,7 +130,7 @@ def test_all_pmus_exact_model_tracks_a_fault(cls):
     d, problem, Z, kinds = _all_pmus()
     est = cls().fit(problem)
     assert est.observability_["verdict"] != "unobservable"
-    X_hat = est.estimate(Z[0], d.test.scenarios[0])
+    X_hat = est.estimate(Z[0], d.test.events[0])
     s = summary(d.test.X[:1], X_hat[None], problem.variables, kinds)
     assert s["coverage"] == 1.0 and not est.failures()
     assert s["l2rel"] < 0.2 and s["l2rel_dx"] < 5.0, s
@@ -140,10 +141,12 @@ def test_one_pmu_is_reported_and_the_run_completes():
     problem = d.problem.sub_problem((39,))
     assert analyse(problem.grid, (39,))["verdict"] in ("unobservable", "weakly observable")
     est = EKF().fit(problem)
-    X_hat = est.estimate(d.test.Z[0][:, 3:], d.test.scenarios[0])
+    X_hat = est.estimate(d.test.Z[0][:, 3:], d.test.events[0])
     assert X_hat.shape == (101, 177)
-    kinds = [f["kind"] for f in est.failures()]
-    assert "observability" in kinds
+    # the verdict belongs to the layout: reported once by layout_diagnostics, never as a per-scenario failure
+    diag = est.layout_diagnostics()
+    assert diag["obs_verdict"] in ("unobservable", "weakly observable") and diag["obs_rank"] <= diag["obs_n"]
+    assert not [f for f in est.failures() if f["kind"] == "observability"]
 
 
 @pytest.mark.parametrize("cls", [EKF, UKF])
@@ -151,7 +154,7 @@ def test_nan_measurement_is_skipped_predict_only(cls):
     d = check_data()
     est = cls().fit(d.problem, d.train)
     z = d.test.Z[0]
-    state = est.init_state(d.test.scenarios[0])
+    state = est.init_state(d.test.events[0])
     for t in range(5):
         state, _ = est.step(state, z[t])
     y_prev, P_prev = state["y"].copy(), state["P"].copy()
@@ -170,7 +173,7 @@ def test_divergence_is_recorded_not_raised():
     est = EKF().fit(d.problem, d.train)
     z = d.test.Z[0].copy()
     z[40:, 0::3] *= 0.5  # the voltages halve: no state explains it
-    X_hat = est.estimate(z, d.test.scenarios[0])
+    X_hat = est.estimate(z, d.test.events[0])
     fails = [f for f in est.failures() if f["kind"] == "diverged"]
     assert fails and 0.8 <= fails[0]["t"] <= 2.0
     k = int(round(fails[0]["t"] / 0.02))
@@ -185,8 +188,9 @@ def test_perturbed_model_and_unknown_topology_run():
     h2 = [r.params["H"] for r in wrong.dynamics if r.model == "GENROU"]
     assert all(abs(b / a - 1) <= 0.05 for a, b in zip(h, h2)) and h != h2
     assert perturb_case(case, 0.05, seed=1).dynamics == wrong.dynamics  # seeded
-    for est in (EKF(model_error=0.05, model_seed=1), UKF(topology_known=False)):
-        X_hat = est.fit(d.problem, d.train).estimate(d.test.Z[0], d.test.scenarios[0])
+    unknown = EventInfo("none", d.test.events[0].outages)  # the pre-fault network throughout
+    for est, told in ((EKF(model_error=0.05, model_seed=1), d.test.events[0]), (UKF(), unknown)):
+        X_hat = est.fit(d.problem, d.train).estimate(d.test.Z[0], told)
         assert X_hat.shape == (101, 177)
 
 

@@ -57,7 +57,7 @@ def _naive_ukf_times(est, Z, scen, frames):
     """filterpy's UKF as documented: fx and hx called once per sigma point."""
     from estimators.kalman import GridProcess
 
-    proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen, True)
+    proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen)
     n, m = proc.n, 3 * len(proc.cols)
     clock = {"t": 0.0}
     ukf = UnscentedKalmanFilter(n, m, est.dt_, hx=lambda x: proc.measure(x[None], clock["t"])[0],
@@ -81,7 +81,7 @@ def _naive_ekf_times(est, Z, scen, frames):
     """An EKF whose Jacobians are built one state (one model call) at a time."""
     from estimators.kalman import GridProcess
 
-    proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen, True)
+    proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen)
     y, P = proc.y0(), np.diag(est.p0_**2)
     n = len(y)
     Q, R = np.diag(est.q_**2), np.diag(est.r_**2)
