@@ -186,13 +186,29 @@ def cmd_simulate(args) -> int:
 def cmd_dataset_build(args) -> int:
     from grid_models.dataset import build_dataset, default_dir, preset_spec
 
+    from grid_models.perturb import check_mismatch
+
+    for mismatch in args.mismatch or []:  # a bad value fails before anything is simulated
+        check_mismatch(mismatch)
     spec = preset_spec(args.preset, n_scenarios=args.scenarios, seed=args.seed, case=args.case)
     out = args.out or default_dir(spec, args.preset)
     ds = build_dataset(spec, out, preset=args.preset, n_jobs=args.jobs, progress=not args.json)
     m = ds.manifest
     info = {"path": str(ds.path), "shape": m["shape"]["X"], "content_hash": m["content_hash"],
             "n_candidates": m["n_candidates"], "n_unstable_skipped": m["n_unstable_skipped"],
-            "split_counts": m["split_counts"], "build_seconds": m["build_seconds"]}
+            "split_counts": m["split_counts"], "build_seconds": m["build_seconds"], "worlds": []}
+    worlds = []
+    for mismatch in args.mismatch or []:  # the grid's worlds: the test scenarios re-simulated, nothing else
+        import time
+
+        from grid_models.worlds import build_world
+
+        t0 = time.perf_counter()
+        w = build_world(ds, mismatch, seed=args.world_seed, split="test", n_jobs=args.jobs, progress=not args.json)
+        worlds.append(w)
+        info["worlds"].append({"mismatch": mismatch, "path": str(w.path), "world_hash": w.world_hash,
+                               "scenarios": len(w.index), "redrawn": w.n_redrawn,
+                               "seconds": round(time.perf_counter() - t0, 1)})
     if args.json:
         _print_json(info)
     else:
@@ -200,6 +216,9 @@ def cmd_dataset_build(args) -> int:
         print(f"dataset {ds.path}: {n} scenarios x {T} samples x {v} variables "
               f"({info['n_unstable_skipped']} unstable candidates skipped), split {info['split_counts']}, "
               f"content hash {info['content_hash'][:16]}")
+        for w in info["worlds"]:
+            print(f"world mismatch {w['mismatch']:g}: {w['scenarios']} test scenarios re-simulated on perturbed grids "
+                  f"({w['redrawn']} unstable draws redrawn) in {w['seconds']:g} s -> {w['path']}")
     return 0
 
 
@@ -429,6 +448,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--case", default=None, help="case (default ieee39)")
     p.add_argument("--out", default=None, help="directory (default: a cache directory named by the arguments)")
     p.add_argument("-j", "--jobs", type=int, default=None, help="worker processes (default: CPU count)")
+    p.add_argument("--mismatch", type=float, action="append", metavar="M",
+                   help="also simulate the test scenarios on grids that differ from the design model by up to M "
+                        "(a fraction in [0, 1); repeat for several worlds; see docs/protocol.md)")
+    p.add_argument("--world-seed", type=int, default=0, help="seed of the grids' draws (default 0)")
     p.add_argument("--json", action="store_true", help="print a JSON summary, no progress bar")
     p.set_defaults(func=cmd_dataset_build)
     p = dsub.add_parser("info", help="describe a built dataset", description="Describe a built dataset.")

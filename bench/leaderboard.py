@@ -210,6 +210,10 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     worlds = sorted({(float(m), str(e)) for m, e in zip(df["mismatch"], df["events"])})
     parts.append("Worlds: " + "; ".join(f"**{world_name(m, e)}**" for m, e in worlds) +
                  " (see `docs/protocol.md`).")
+    real = [m for m, e in worlds if m and e == "breakers"]
+    if real:
+        parts.append(f"The real-grid world is the grid ≠ design model (mismatch {', '.join(f'{m:g}' for m in real)}) "
+                     "with only the breaker operations told: its tables answer which estimator to run on a real grid.")
     parts.append("")
     n_test = df["n_test_scenarios"].dropna()
     parts.append(f"{len(df)} cells; scored on {int(n_test.max()) if len(n_test) else 0} test scenarios of the "

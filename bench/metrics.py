@@ -76,7 +76,7 @@ def _quantile_inf(v, q: float) -> float:
     return float(v[lo] + (h - lo) * (v[hi] - v[lo]))
 
 
-def recovery(X, X_hat, clear_frame, dt, *, band=0.1) -> dict:
+def recovery(X, X_hat, clear_frame, dt, *, band=0.2) -> dict:
     """Lost track and time to recover, per scenario, over the post-clearing frames (docs/metrics.md).
 
     X, X_hat: (n, T, n_vars) truth and estimate (X_hat may hold NaN); clear_frame: (n,) int, the first

@@ -2,10 +2,20 @@
 
 Every cell gets the same data as every other cell of its sweep point: the dataset's split,
 measurements drawn with the cell's seed (noise and dropouts), the same test scenarios, and the
-same metric code (:mod:`bench.metrics`). A cell's result is written to
-``OUT/cells/<key>.json`` the moment it finishes (atomically); a run that is stopped and started
-again with ``resume`` does only the cells that are missing. A cell that raises is recorded with
-its error and the sweep goes on.
+same metric code (:mod:`bench.metrics`).
+
+Fit once, score in many worlds: cells that differ only in their world (mismatch, events) share
+one fit (:meth:`bench.suite.Cell.fit_key`); the runner fits it once, saves it in
+``OUT/fits/<fit key>/`` (so that a later run that adds a world loads it) and scores it in each
+world: the test scenarios simulated on the perturbed grids of that mismatch
+(:mod:`grid_models.worlds`, built once before the cells run), and what the estimator is told of
+each scenario's events (an :class:`estimators.events.EventInfo` at the cell's level, never the
+true scenario). A fit sees the training and validation data of the design model and no events.
+
+A cell's result is written to ``OUT/cells/<key>.json`` the moment its group finishes
+(atomically); a run that is stopped and started again does only the cells that are missing. Keys
+hash the source code, not the commit, so a commit that changes only docs, tests or leaderboards
+keeps every finished cell. A cell that raises is recorded with its error and the sweep goes on.
 """
 
 from __future__ import annotations

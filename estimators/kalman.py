@@ -7,20 +7,24 @@ of each of the k PMU buses, so that the measured frequency is modelled exactly a
 forms it (f = 1 + (theta - z)/(omega_b Tf), Tf dz/dt = theta - z).
 
 Process model: the grid model's own equations (:class:`grid_models.dynamics.GridModel`,
-the filter's copy of it: exact, or perturbed with ``model_error``), integrated from frame to
-frame with ``substeps`` RK4 steps; the network is solved inside (Kron-reduced per
-topology). By default the filter is told the configuration, the fault and clearing times
-and the post-fault topology (``topology_known``); otherwise it keeps the pre-fault network.
+the filter's copy of it: the design model the harness gives, or that model perturbed further
+with ``model_error``), integrated from frame to frame with ``substeps`` RK4 steps; the network
+is solved inside (Kron-reduced per topology). The filter models exactly the topologies the
+:class:`estimators.events.EventInfo` given to ``init_state`` lists: at the ``oracle`` level the
+fault-on network and the clearing, at ``breakers`` the line opened at its reported time, at
+``none`` the pre-fault network throughout (the configuration is known at every level).
 Measurement model: V [p.u.], theta [deg] and f [p.u.] of the PMU buses; angle residuals are
 wrapped to +-180 degrees.
 
 Documented rules, never tuned per scenario:
 
-- **R** = diag((alpha * s_ref)^2 + s_floor^2) per channel: alpha the PMU noise level, s_ref
-  the channel's typical standard deviation over a fault trajectory (from the training
+- **R** = diag((alpha * s_ref)^2 + s_floor^2 + s_pmu^2) per channel: alpha the PMU noise level,
+  s_ref the channel's typical standard deviation over a fault trajectory (from the training
   measurements when given, else from three fault simulations of the filter's own model),
   s_floor the accuracy of a good PMU in a transient (0.1 % in V, 0.05 deg, 1e-4 p.u. = 6 mHz
-  in f, within IEEE C37.118.1's limits), which also covers the filter's own discretisation.
+  in f, within IEEE C37.118.1's limits), which also covers the filter's own discretisation,
+  and s_pmu the sigma of the PMUs' named error model where the problem has one (``c37.118``:
+  the datasheet of a compliant PMU, which an operator knows).
 - **Q** = diag(q^2) per frame with q a base level per kind of state (``Q_BASE``) times
   ``q_scale`` times (1 + 20 * model_error): more model error, more process noise.
 - **P0** = diag(p^2) with p per kind (``P0_BASE``) times (1 + 20 * model_error).
@@ -39,12 +43,31 @@ UKF: filterpy's UnscentedKalmanFilter with Van der Merwe sigma points, all 2n + 
 propagated and measured as one batched call (:class:`estimators.kalman_core.BatchUKF`), and
 a guarded square root.
 
+Disturbance rules, when the filter is not told the fault (events ``breakers`` or ``none``;
+``disturbance_handling``, default on). They look at the innovations only, never at the truth:
+
+- **detect**: a frame whose normalised innovation squared over its m usable channels exceeds
+  DIST_FACTOR (10) times the (1 - DIST_P) = 99.99 % point of chi2(m) is disturbed (a fault on:
+  the PMUs see a network the model does not have). At most DIST_MAX_FRAMES (15, 0.3 s, longer
+  than any fault of the dataset) in a row count as disturbed; a longer one is a lasting model
+  error, left to the divergence watch.
+- **skip and inflate**: a disturbed frame is predict only, its process noise DIST_Q (10) times Q,
+  and each rotor speed's at least dt / (2H), the most one frame of a fault can change it (all
+  of the machine's rated power lost; H from the filter's own model).
+- **re-anchor**: when the disturbance ends, and at each breaker operation the filter is told
+  of, P grows by P0 (REANCHOR = 1 initial standard deviation), and the next RECOVER_FRAMES (10)
+  updates weight each channel by Huber's rule (HUBER_C = 1.345 standardised innovations; R_ii
+  divided by the weight) in place of the EKF's gate, which would drop every channel of a state
+  that is far off.
+- disturbed frames stay out of the divergence watch's innovation window.
+
 Failures: a filter whose state or covariance becomes non-finite or physically implausible
 (a speed 20 % off nominal, a flux beyond 5 p.u.), whose covariance cannot be repaired, or
 whose normalised innovation squared, averaged over 25 frames, stays above 100 times the
 99.9 % point of its chi-square band, is stopped and recorded as diverged with the
-time; its later estimates are NaN. A layout the observability analysis finds unobservable is
-recorded as an observability failure (the filter still runs). Neither raises.
+time; its later estimates are NaN; it never raises. The layout's linearised observability
+(rank, condition number, verdict) is a fact about the layout, reported once by
+``layout_diagnostics``, not as a failure of each scenario.
 """
 
 from __future__ import annotations
@@ -573,8 +596,9 @@ class EKF(_KalmanBase):
     """Extended Kalman filter (filterpy's ExtendedKalmanFilter) on the whole system.
 
     Hyperparameters: ``model_error`` (fraction by which inertias, reactances and loads of the
-    filter's model are perturbed, seeded by ``model_seed``; 0 = exact model), ``topology_known``,
-    ``substeps`` (RK4 steps per frame), ``q_scale``, ``pmu_tf`` (the PMU frequency filter, s).
+    filter's model are perturbed further, seeded by ``model_seed``; 0 = the design model as
+    given), ``substeps`` (RK4 steps per frame), ``q_scale``, ``pmu_tf`` (the PMU frequency
+    filter, s), ``disturbance_handling`` (the rules above for a fault the filter is not told of).
     """
 
     name = "ekf"
@@ -688,21 +712,24 @@ class UKF(_KalmanBase):
             kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
         kf.theta_mask["theta"] = (keep % 3) == 1
         r2 = self.r_**2
+        measure = lambda s: proc.measure(s, t)  # noqa: E731
         if st["handling"] and st["k"] > 0:
-            nu, S = self._innovation(kf, proc, z, keep, t, r2)
+            sig_h = proc.measure(kf.sigmas_f, t)  # measured once: the update below reuses them
+            measure = lambda s: sig_h  # noqa: E731  (the update measures these same sigma points)
+            nu, S = self._innovation(kf, sig_h[:, keep], z, keep, r2)
             d2 = nis(nu, S)
             if self._is_disturbed(st, d2, keep.size):  # a fault the model does not know of: predict only
                 return kf.x.copy(), kf.P + self._q_disturbance(), d2, True
             if st["recovering"]:  # just re-anchored: Huber-weighted channels
                 r2 = r2.copy()
                 r2[keep] = self._huber_r2(r2[keep], nu, np.diag(S))
-        kf.update_subset(z, np.diag(r2), keep, lambda s: proc.measure(s, t))
+        kf.update_subset(z, np.diag(r2), keep, measure)
         return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S), False
 
     @staticmethod
-    def _innovation(kf, proc, z, keep, t, r2):
-        """The innovation nu and its covariance S of the channels ``keep``, before the update."""
-        sig_h = proc.measure(kf.sigmas_f, t)[:, keep]
+    def _innovation(kf, sig_h, z, keep, r2):
+        """The innovation nu and its covariance S of the channels ``keep`` (their measured sigma
+        points ``sig_h``), before the update."""
         zp, S = kf._ut(sig_h, kf.Wm, kf.Wc, np.diag(r2[keep]))
         nu = np.asarray(z[keep], dtype=float) - zp
         theta = (keep % 3) == 1

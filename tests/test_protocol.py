@@ -220,3 +220,10 @@ def test_a_commit_that_changes_no_code_keeps_every_finished_cell(tmp_path, monke
     monkeypatch.setattr(environment, "environment", lambda: env)
     monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("no cell may rerun"))
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json"]) == 0
+
+
+def test_dataset_build_refuses_a_bad_mismatch_before_simulating(tmp_path, capsys):
+    assert main(["dataset", "build", "--preset", "small", "--out", str(tmp_path / "d"), "--mismatch", "1.5"]) == 2
+    err = capsys.readouterr().err
+    assert "mismatch 1.5 must be a fraction in [0, 1)" in err and "Traceback" not in err
+    assert not (tmp_path / "d").exists()
