@@ -62,9 +62,11 @@ def environment() -> dict:
     except Exception:  # torch missing or broken: still describe the machine
         threads = None
     commit = _git("rev-parse", "HEAD")
-    # dirty = the code or data differs from the commit. Prose does not count (docs/), nor the
-    # leaderboards a run writes itself: else the second suite of `run a; run b` is always "dirty"
-    dirty = _git("status", "--porcelain", "--", ".", ":(exclude)leaderboards", ":(exclude)docs")
+    # dirty = what a run computes differs from the commit: the packages (their code, case data and
+    # suites; not the benchmarks) or the install. Prose (README, docs/), tests and the leaderboards
+    # a run writes itself do not count: else the second suite of `run a; run b` is always "dirty"
+    dirty = _git("status", "--porcelain", "--", *SOURCE_PACKAGES, f":(exclude){SOURCE_EXCLUDE[0]}",
+                 "pyproject.toml")
     return {"commit": commit or "unknown", "dirty": bool(dirty) if dirty is not None else None,
             "python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
             "cpu_count": os.cpu_count(), "torch_threads": threads, "gpu": gpu or "none",

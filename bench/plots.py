@@ -76,12 +76,18 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
     ok = df[(df["status"] == "ok") & (df["dropout"] == 0)]
     if ok.empty or ok["n_pmus"].nunique() < 2:
         return None
-    worlds = sorted({(float(m), str(e)) for m, e in zip(ok["mismatch"], ok["events"])})
-    fig, axes = plt.subplots(1, len(worlds), figsize=(6 * len(worlds), 4.4), squeeze=False, sharey=True)
+    mismatches = sorted(set(ok["mismatch"].astype(float)))
+    levels = [e for e in ("oracle", "breakers", "none") if e in set(ok["events"])]
+    # one panel per world: a row per events level, a column per mismatch
+    fig, axes = plt.subplots(len(levels), len(mismatches), figsize=(5.2 * len(mismatches), 3.8 * len(levels)),
+                             squeeze=False, sharey=True)
     values = ok["l2rel"][np.isfinite(ok["l2rel"]) & (ok["l2rel"] > 0)]
     log = len(values) and values.max() / values.min() > 100
-    for ax, (m, e) in zip(axes[0], worlds):
+    for ax, (e, m) in zip(axes.flat, [(e, m) for e in levels for m in mismatches]):
         part = ok[(ok["mismatch"] == m) & (ok["events"] == e)]
+        if part.empty:
+            ax.axis("off")
+            continue
         for est in dict.fromkeys(part["estimator"]):
             sub = part[part["estimator"] == est].groupby("n_pmus")["l2rel"].mean()
             ax.plot(sub.index, sub.values, marker="o", label=est)
@@ -89,9 +95,10 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
         if log:
             ax.set_yscale("log")
         ax.set_xlabel("number of PMUs")
-        ax.set_title(world_name(m, e), fontsize=8)
+        ax.set_title(world_name(m, e).replace(", ", ",\n", 1), fontsize=8)
         ax.grid(alpha=0.3, which="both")
-    axes[0][0].set_ylabel("mean ℓ2,rel [%]")
+    for row in axes:
+        row[0].set_ylabel("mean ℓ2,rel [%]")
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     return _save(fig, path, dpi=100)

@@ -197,3 +197,54 @@ def test_perturbed_model_and_unknown_topology_run():
 @pytest.mark.parametrize("est", [EKF(), UKF()], ids=["EKF", "UKF"])
 def test_contract(est):
     check_estimator(est)
+
+
+def _unknown_fault_stream(noise_seed=0):
+    """A bolted fault on 16-17 at 0.4 s, cleared by opening the line 0.12 s later, with C37.118 PMU errors."""
+    from grid_models.dynamics import Fault
+    from grid_models.simulate import Scenario, simulate
+
+    d = check_data()
+    sc = Scenario(fault=Fault(branch="16-17", location=0.4), t_fault=0.4, t_clear=0.52, trip=True)
+    res = simulate(d.problem.grid, [sc, Scenario()], duration=2.0)
+    X = res.full_state()
+    Z, _ = measure(X, d.problem.variables, d.problem.layout, PMUModel(error_model="c37.118"), seed=noise_seed)
+    problem = Problem(d.problem.layout, d.problem.channels, d.problem.variables, d.problem.units, 0.02,
+                      grid=d.problem.grid, noise_model="c37.118")
+    return d, sc, X, Z, problem
+
+
+@pytest.mark.parametrize("cls", [EKF, UKF], ids=["EKF", "UKF"])
+def test_disturbance_rules_carry_a_filter_through_a_fault_it_is_not_told_of(cls):
+    d, sc, X, Z, problem = _unknown_fault_stream()
+    told = EventInfo.from_scenario(sc, "breakers")
+    kinds = list(d.problem.variables)
+    err = {}
+    for handling in (True, False):
+        est = cls(disturbance_handling=handling).fit(problem, d.train)
+        state = est.init_state(told)
+        out, flagged = [], []
+        for k, z in enumerate(Z[0]):
+            state, x = est.step(state, z)
+            out.append(x)
+            if state["disturbed"]:
+                flagged.append(k)
+        err[handling] = summary(X[:1], np.array(out)[None], kinds, [k.split("_")[0] for k in kinds])
+        if handling:
+            # the chi-square test fires at the fault's first frame (0.42 s) and for a few frames after
+            # clearing (0.52 s), while the state is still off; then the filter re-anchors
+            assert flagged[0] == 21 and len(flagged) <= 15 and state["n_reanchored"] >= 1
+            assert not est.failures()
+    assert err[True]["coverage"] == 1.0
+    assert err[True]["l2rel"] < err[False]["l2rel"] or err[False]["coverage"] < 1.0
+
+
+def test_the_disturbance_test_stays_quiet_without_a_disturbance():
+    d, sc, X, Z, problem = _unknown_fault_stream()
+    est = EKF().fit(problem, d.train)
+    state = est.init_state(EventInfo("none"))
+    for z in Z[1]:  # the undisturbed scenario
+        state, _ = est.step(state, z)
+    assert state["n_disturbed"] == 0 and state["n_reanchored"] == 0
+    # and told the fault (oracle), the rules do not run at all
+    assert not est.init_state(EventInfo.from_scenario(sc, "oracle"))["handling"]
