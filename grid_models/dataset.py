@@ -442,27 +442,38 @@ class Dataset:
                        f_nominal_hz=f_nominal_hz)
 
 
-def load_dataset(path, verify: bool = True) -> Dataset:
-    """Load a dataset directory; with ``verify`` every file's sha256 is checked against the manifest."""
+def read_verified(path, fmt: str, corrupt=None, *, verify: bool = True, kind: str = "dataset"):
+    """(manifest, X) of a directory written as datasets and worlds are: ``manifest.json`` (written
+    last) with the format ``fmt``, the sha256 of every file and the shape of ``X.npy``; with
+    ``verify`` every file's sha256 is checked. ``X`` is memory-mapped. Anything missing or
+    different raises ``corrupt`` (default :class:`DatasetCorrupt`) naming the file."""
+    corrupt = corrupt or DatasetCorrupt
     path = Path(path)
     mpath = path / "manifest.json"
     if not mpath.exists():
-        raise DatasetCorrupt(f"{path}: no manifest.json (not a dataset, or its build did not finish)")
+        raise corrupt(f"{path}: no manifest.json (not a {kind}, or its build did not finish)")
     try:
         manifest = json.loads(mpath.read_text())
     except ValueError as exc:
-        raise DatasetCorrupt(f"{mpath}: not valid JSON ({exc})") from None
-    if manifest.get("format") != FORMAT:
-        raise DatasetCorrupt(f"{mpath}: format {manifest.get('format')!r} is not {FORMAT}")
+        raise corrupt(f"{mpath}: not valid JSON ({exc})") from None
+    if manifest.get("format") != fmt:
+        raise corrupt(f"{mpath}: format {manifest.get('format')!r} is not {fmt}")
     for name, digest in manifest["files"].items():
         f = path / name
         if not f.exists():
-            raise DatasetCorrupt(f"{f}: missing")
+            raise corrupt(f"{f}: missing")
         if verify and _sha256_file(f) != digest:
-            raise DatasetCorrupt(f"{f}: content does not match its sha256 in the manifest")
+            raise corrupt(f"{f}: content does not match its sha256 in the manifest")
     X = np.load(path / "X.npy", mmap_mode="r")
     if list(X.shape) != manifest["shape"]["X"]:
-        raise DatasetCorrupt(f"{path / 'X.npy'}: shape {X.shape} differs from the manifest")
+        raise corrupt(f"{path / 'X.npy'}: shape {X.shape} differs from the manifest")
+    return manifest, X
+
+
+def load_dataset(path, verify: bool = True) -> Dataset:
+    """Load a dataset directory; with ``verify`` every file's sha256 is checked against the manifest."""
+    path = Path(path)
+    manifest, X = read_verified(path, FORMAT, DatasetCorrupt, verify=verify)
     return Dataset(path, X, np.load(path / "t.npy"), pd.read_csv(path / "variables.csv", keep_default_na=False),
                    pd.read_csv(path / "scenarios.csv", keep_default_na=False), manifest)
 

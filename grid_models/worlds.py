@@ -42,7 +42,7 @@ import numpy as np
 
 from .atomic import atomic_write, save_npy
 from .case import GridCase
-from .dataset import Chunks, Dataset, case_fingerprint
+from .dataset import Chunks, Dataset, _sha256_file, case_fingerprint, read_verified
 from .errors import DsebenchError
 from .io.loader import load_case
 from .perturb import apply_factors, check_mismatch, draw_factors, grid_model_for, perturb_grid
@@ -280,14 +280,6 @@ def _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress
     return results
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _write_world(out, ds, key, m, seed, split, ids, X, factors, attempts, redraws, names, sim, *, build_s, sim_s):
     X = np.ascontiguousarray(X, dtype=np.float32)
     params = {"format": FORMAT, "mismatch": m, "seed": seed, "split": split, "case": ds.manifest["spec"]["case"],
@@ -331,24 +323,7 @@ def _write_world(out, ds, key, m, seed, split, ids, X, factors, attempts, redraw
 def load_world(path, verify: bool = True) -> World:
     """Load a world directory; with ``verify`` every file's sha256 is checked against the manifest."""
     path = Path(path)
-    mpath = path / "manifest.json"
-    if not mpath.exists():
-        raise WorldCorrupt(f"{path}: no manifest.json (not a world, or its build did not finish)")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except ValueError as exc:
-        raise WorldCorrupt(f"{mpath}: not valid JSON ({exc})") from None
-    if manifest.get("format") != FORMAT:
-        raise WorldCorrupt(f"{mpath}: format {manifest.get('format')!r} is not {FORMAT}")
-    for name, digest in manifest["files"].items():
-        f = path / name
-        if not f.exists():
-            raise WorldCorrupt(f"{f}: missing")
-        if verify and _sha256_file(f) != digest:
-            raise WorldCorrupt(f"{f}: content does not match its sha256 in the manifest")
-    X = np.load(path / "X.npy", mmap_mode="r")
-    if list(X.shape) != manifest["shape"]["X"]:
-        raise WorldCorrupt(f"{path / 'X.npy'}: shape {X.shape} differs from the manifest")
+    manifest, X = read_verified(path, FORMAT, WorldCorrupt, verify=verify, kind="world")
     params = json.loads((path / "grid_params.json").read_text())
     rows = params["scenarios"]
     return World(path=path, X=X, index=np.array([r["scenario"] for r in rows], dtype=int),
