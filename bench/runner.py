@@ -82,7 +82,8 @@ def build_estimator(cell: Cell, case):
     return make_estimator(spec.name, **params)
 
 
-def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, progress=False):
+def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_nominal_hz: float = 60.0,
+                    progress=False):
     """The test trajectories X of the world ``mismatch`` and the PMU measurements Z of them.
 
     The measurements are drawn over the whole dataset with the test rows replaced by the world's,
@@ -108,18 +109,11 @@ def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, pro
     sub = np.asarray(X_all[:, :, cols])  # only the PMU channels of every scenario: the noise draws' shape
     sub[test_idx] = X_test[:, :, cols]
     names = [ds.variable_names[c] for c in cols]
-    Z, _ = measure(sub, names, buses, pmu, seed=seed, dataset_rate=ds.rate,
-                   f_nominal_hz=_nominal_hz(ds))
+    Z, _ = measure(sub, names, buses, pmu, seed=seed, dataset_rate=ds.rate, f_nominal_hz=f_nominal_hz)
     return X_test, Z[test_idx], world
 
 
 _WORLDS: dict = {}
-
-
-def _nominal_hz(ds) -> float:
-    from grid_models.io import load_case
-
-    return float(load_case(ds.manifest["spec"]["case"]).frequency_hz)
 
 
 def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> list[dict]:
@@ -151,11 +145,6 @@ def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> lis
         row.update({f"env_{k}": v for k, v in environment().items()})
         rows.append(row)
     return rows
-
-
-def run_cell(cell: Cell, suite_dataset: dict, evaluation: dict, out_dir: str) -> dict:
-    """Fit (or load the fit), estimate, score one cell; never raises."""
-    return run_group([cell], suite_dataset, evaluation, out_dir)[0]
 
 
 def _fitted(cell, suite_dataset, evaluation, out_dir: Path, state: dict):
@@ -247,7 +236,8 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     cap = int(evaluation.get("test_scenarios", 0))
     if cap:
         test_idx = test_idx[:cap]
-    X_test, Z_test, world = world_test_data(ds, cell.mismatch, cell.seed, test_idx, st["buses"], st["pmu"])
+    X_test, Z_test, world = world_test_data(ds, cell.mismatch, cell.seed, test_idx, st["buses"], st["pmu"],
+                                            f_nominal_hz=float(st["case"].frequency_hz))
     told = [EventInfo.from_scenario(scen[i], cell.events, delay_frames=_delay(evaluation), dt=problem.dt)
             for i in test_idx]
     test = Trajectories(Z_test, X_test, told)

@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from grid_models.errors import DsebenchError
+from grid_models.pmu import parse_noise
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 
@@ -133,12 +134,6 @@ class Suite:
                 out.append(Cell(self.name, est, str(layout), alpha, float(dropout), float(mismatch), str(events),
                                 int(seed), model or ""))
         return out
-
-
-def parse_noise(value):
-    from grid_models.pmu import parse_noise as parse
-
-    return parse(value)
 
 
 def _fail(path, key, msg):
