@@ -285,10 +285,13 @@ def cmd_run(args) -> int:
                    resume=args.resume, progress=not args.json)
     md = write_report(out, suite.name, args.command_line, out_dir=args.leaderboards)
     n_err = int((df["status"] == "error").sum())
+    floors = int((df.get("estimator_name") == "svd_floor").sum()) if "estimator_name" in df.columns else 0
+    n_cells = len(df) - floors
     if args.json:
-        _print_json({"results": str(out), "leaderboard": str(md), "cells": len(df), "errors": n_err})
+        _print_json({"results": str(out), "leaderboard": str(md), "cells": n_cells, "floors": floors,
+                     "errors": n_err})
     else:
-        print(f"{len(df)} cells ({n_err} failed) -> {out}/results.parquet; leaderboard {md}")
+        print(f"{n_cells} cells ({n_err} failed) and {floors} floor rows -> {out}/results.parquet; leaderboard {md}")
         for _, r in df[df["status"] == "error"].iterrows():
             print(f"  cell {r['estimator']} on {r['layout']} failed: {r['error']}", file=sys.stderr)
     return 0

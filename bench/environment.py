@@ -19,10 +19,11 @@ PACKAGES = ("dsebench", "numpy", "scipy", "pandas", "torch", "filterpy", "tabula
 ROOT = Path(__file__).resolve().parents[1]
 
 # What cells run: the Python source of the three packages, and the case data the grid is built
-# from. Not bench/perf/ (benchmarks, which no cell runs), not the suites (a cell hashes its own
-# parameters), not docs, tests or leaderboards.
+# from. Not bench/perf/ (benchmarks, which no cell runs), not the modules that only render stored
+# results (tables, plots, comparisons: a new table layout must not recompute a sweep), not the
+# suites (a cell hashes its own parameters), not docs, tests or leaderboards.
 SOURCE_PACKAGES = ("grid_models", "estimators", "bench")
-SOURCE_EXCLUDE = ("bench/perf",)
+SOURCE_EXCLUDE = ("bench/perf", "bench/leaderboard.py", "bench/plots.py", "bench/report.py", "bench/compare.py")
 CASE_DATA = "grid_models/cases"
 
 
@@ -65,7 +66,7 @@ def environment() -> dict:
     # dirty = what a run computes differs from the commit: the packages (their code, case data and
     # suites; not the benchmarks) or the install. Prose (README, docs/), tests and the leaderboards
     # a run writes itself do not count: else the second suite of `run a; run b` is always "dirty"
-    dirty = _git("status", "--porcelain", "--", *SOURCE_PACKAGES, f":(exclude){SOURCE_EXCLUDE[0]}",
+    dirty = _git("status", "--porcelain", "--", *SOURCE_PACKAGES, *(f":(exclude){e}" for e in SOURCE_EXCLUDE),
                  "pyproject.toml")
     return {"commit": commit or "unknown", "dirty": bool(dirty) if dirty is not None else None,
             "python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),

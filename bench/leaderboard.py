@@ -19,6 +19,13 @@ from tabulate import tabulate
 
 from .metrics import CLASSES
 
+#: estimator names whose rows are baselines (what every estimator must beat) and floors (what none
+#: can beat: the truth projected onto the SVD basis; not estimators, never ranked)
+BASELINES = ("mean", "linear")
+FLOOR = "svd_floor"
+GRID_MODEL_ESTIMATORS = ("ekf", "ukf")  # results of versions that did not record uses_grid_model
+KNOWN = "model and events known"
+
 WORLD = ["mismatch", "events"]
 AXES = WORLD + ["noise", "noise_model", "dropout"]
 FRAME_MS = 20.0
@@ -81,11 +88,47 @@ def _fmt(values):
 
 def _num(v):
     """Three decimals; two significant digits below 0.01 (an EKF's 0.0003 % is not 0)."""
-    return f"{v:.3f}" if v == 0 or abs(v) >= 0.01 else f"{v:.2g}"
+    if abs(v) < 1e-9:  # rounding noise of an exact zero (the eta = 1 floor is the identity)
+        return "0"
+    return f"{v:.3f}" if abs(v) >= 0.01 else f"{v:.2g}"
 
 
 def _est_order(df):
     return list(dict.fromkeys(df["estimator"]))
+
+
+def row_kind(r) -> str:
+    """"floor", "baseline", "reference" (a filter that knows the grid model in the world where the
+    grid is the model and the events are told: it knows everything but the state) or "estimator"."""
+    name = str(r.get("estimator_name", ""))
+    if name == FLOOR:
+        return "floor"
+    if name in BASELINES:
+        return "baseline"
+    uses_grid = r.get("uses_grid_model")
+    if uses_grid is None or (isinstance(uses_grid, float) and np.isnan(uses_grid)):
+        uses_grid = name in GRID_MODEL_ESTIMATORS
+    if bool(uses_grid) and not float(r.get("mismatch", 0) or 0) and str(r.get("events", "oracle")) == "oracle":
+        return "reference"
+    return "estimator"
+
+
+def _kinds(part: pd.DataFrame) -> dict[str, str]:
+    return {est: row_kind(part[part["estimator"] == est].iloc[0]) for est in _est_order(part)}
+
+
+def _ordered(part: pd.DataFrame) -> list[tuple[str, str]]:
+    """(estimator, kind): estimators and references first, then baselines, then floors."""
+    rank = {"estimator": 0, "reference": 0, "baseline": 1, "floor": 2}
+    kinds = _kinds(part)
+    order = {e: i for i, e in enumerate(kinds)}
+    # floors by their name (eta ascending: "0.99" < "0.999" < "1"), the others as the suite lists them
+    return sorted(kinds.items(), key=lambda kv: (rank[kv[1]], kv[0] if kv[1] == "floor" else "", order[kv[0]]))
+
+
+def _row_label(est: str, kind: str) -> str:
+    return {"reference": f"{est} ({KNOWN})", "baseline": f"{est} (baseline)",
+            "floor": f"*{est}: floor, not an estimator*"}.get(kind, est)
 
 
 def metric_table(df: pd.DataFrame, metric: str) -> list[tuple[str, str]]:
@@ -98,12 +141,75 @@ def metric_table(df: pd.DataFrame, metric: str) -> list[tuple[str, str]]:
     for point, part in ok.groupby(AXES, sort=True):
         layouts = _layout_order(part["layout"])
         rows = []
-        for est in _est_order(part):
+        for est, kind in _ordered(part):
             sub = part[part["estimator"] == est]
-            rows.append([est] + [_fmt(sub[sub["layout"] == lay][metric].tolist()) for lay in layouts])
+            rows.append([_row_label(est, kind)] + [_fmt(sub[sub["layout"] == lay][metric].tolist()) for lay in layouts])
         out.append((point_title(dict(zip(AXES, point))), tabulate(rows, headers=["estimator"] + layouts,
                                                                    tablefmt="github")))
     return out
+
+
+def best_table(df: pd.DataFrame, metric: str = "l2rel") -> list[tuple[str, str]]:
+    """Per world and sweep point, one line per layout: the best deployable estimator (not a floor,
+    not a filter told the exact model and the events), its score, and its margin over the linear
+    baseline (negative: below it)."""
+    df = normalise(df)
+    ok = df[df["status"] == "ok"]
+    out = []
+    for point, part in ok.groupby(AXES, sort=True):
+        kinds = _kinds(part)
+        usable = [e for e, k in kinds.items() if k in ("estimator", "baseline")]
+        linear = [e for e in usable if str(part[part["estimator"] == e]["estimator_name"].iloc[0]) == "linear"]
+        rows = []
+        for lay in _layout_order(part["layout"]):
+            at = part[part["layout"] == lay]
+            means = {e: at[at["estimator"] == e][metric].mean() for e in usable if (at["estimator"] == e).any()}
+            means = {e: v for e, v in means.items() if np.isfinite(v)}
+            if not means:
+                continue
+            best = min(means, key=means.get)
+            lin = means.get(linear[0]) if linear else None
+            if lin is None:
+                rows.append([lay, best, _num(means[best]), "–", "–"])
+                continue
+            if best == linear[0]:  # the margin of the best of the others: how far they stay above it
+                others = {e: v for e, v in means.items() if e != best}
+                runner_up = min(others, key=others.get) if others else None
+                margin = (f"{best} is best; next {runner_up} {100 * (others[runner_up] / lin - 1):+.1f} %"
+                          if runner_up else "–")
+            else:
+                margin = f"{100 * (means[best] / lin - 1):+.1f} %"
+            rows.append([lay, best, _num(means[best]), _num(lin), margin])
+        if rows:
+            out.append((point_title(dict(zip(AXES, point))),
+                        tabulate(rows, headers=["layout", "best deployable", metric, "linear", "margin over linear"],
+                                 tablefmt="github", disable_numparse=True)))
+    return out
+
+
+def search_table(df: pd.DataFrame) -> str | None:
+    """What each searched or selected estimator chose on the validation split, and what the search
+    cost (CPU minutes: process time, all threads); one row per fit."""
+    if "selected_params" not in df.columns:
+        return None
+    ok = df[(df["status"] == "ok") & df["selected_params"].notna()]
+    ok = ok[ok["selected_params"].astype(str) != ""]
+    if ok.empty:
+        return None
+    rows = []
+    order = _layout_order(ok["layout"])
+    for (est, lay, noise, model, seed), part in ok.groupby(["estimator", "layout", "noise", "noise_model", "seed"],
+                                                           sort=False):
+        r = part.iloc[0]
+        cpu = r.get("search_cpu_s")
+        rank = r.get("svd_rank")
+        noise_s = model or f"α={noise:g}"
+        rows.append([est, lay, noise_s + (f", seed {seed}" if seed else ""), r["selected_params"],
+                     "–" if rank is None or not np.isfinite(rank) else int(rank),
+                     "–" if cpu is None or not np.isfinite(cpu) else f"{cpu / 60:.1f}"])
+    rows.sort(key=lambda x: (x[0], order.index(x[1])))
+    return tabulate(rows, headers=["estimator", "layout", "noise", "chosen on validation", "SVD rank",
+                                   "search [CPU min]"], tablefmt="github")
 
 
 def point_title(p: dict) -> str:
@@ -139,7 +245,7 @@ def _short_point(r) -> str:
 def failure_table(df: pd.DataFrame) -> str:
     """Per cell, what a user would count as a failure: a divergence (the filter stopped), a lost
     track (after clearing, worse than holding the pre-fault state), and the time to recover."""
-    df = normalise(df)
+    df = _no_floors(normalise(df))
     rows = []
     for _, r in df.iterrows():
         if r["status"] != "ok":
@@ -187,8 +293,14 @@ def observability_table(df: pd.DataFrame) -> str | None:
                     tablefmt="github")
 
 
+def _no_floors(df: pd.DataFrame) -> pd.DataFrame:
+    if "estimator_name" not in df.columns:
+        return df
+    return df[df["estimator_name"] != FLOOR]
+
+
 def latency_table(df: pd.DataFrame) -> str:
-    ok = df[df["status"] == "ok"]
+    ok = _no_floors(df[df["status"] == "ok"])
     if ok.empty:
         return "(no results)"
     rows = []
@@ -216,15 +328,28 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
                      "with only the breaker operations told: its tables answer which estimator to run on a real grid.")
     parts.append("")
     n_test = df["n_test_scenarios"].dropna()
-    parts.append(f"{len(df)} cells; scored on {int(n_test.max()) if len(n_test) else 0} test scenarios of the "
+    n_floor = int((df["estimator_name"] == FLOOR).sum()) if "estimator_name" in df.columns else 0
+    parts.append(f"{len(df) - n_floor} cells" + (f" and {n_floor} floor rows" if n_floor else "") + f"; scored on {int(n_test.max()) if len(n_test) else 0} test scenarios of the "
                  f"dataset {str(df['dataset_hash'].dropna().iloc[0])[:16] if df['dataset_hash'].notna().any() else '?'}"
                  "; ℓ2,rel as defined in `docs/metrics.md` (mean over all 177 variables, ± std over seeds).")
     parts.append("")
+    best = dict(best_table(df))
+    parts += ["Rows: estimators; *(baseline)*: what every estimator must beat (`mean`: the training mean; "
+              "`linear`: ridge regression on SHRED's lag window); *floor*: the truth projected onto the SVD "
+              f"basis, what no decoder to that basis can beat (not an estimator, never ranked); *({KNOWN})*: a "
+              "Kalman filter given the exact grid and the fault, a reference rather than a deployable estimator. "
+              "See `docs/estimators.md`.", ""]
     for title, table in metric_table(df, "l2rel"):
         parts += [f"## Mean ℓ2,rel [%] ({title})", "", table, ""]
+        if title in best:
+            parts += ["Best deployable estimator per layout, and its margin over the linear baseline:", "",
+                      best[title], ""]
     for title, table in metric_table(df, "l2rel_dx"):
         parts += [f"## Mean ℓ2,rel of Δx [%] ({title})", "", table, ""]
     parts += ["## ℓ2,rel [%] per variable class", "", class_table(df), ""]
+    search = search_table(df)
+    if search:
+        parts += ["## Configurations chosen on the validation split, and the search's cost", "", search, ""]
     obs = observability_table(df)
     if obs:
         parts += ["## Observability of each layout (linearised, at the pre-fault operating point)", "", obs, ""]

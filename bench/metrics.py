@@ -13,6 +13,11 @@ Class means (V, f, theta, omega, delta, psi1d, psi1q, psi2q, psifd) average the 
 values of a class; ``mean`` averages all variables. Samples where the estimate is not finite
 (a diverged filter) are left out and counted in ``coverage``.
 
+``svd_floor`` scores the SVD projection of the truth (the training split's basis at energy eta,
+as SHRED, SDN and the linear baseline use it): what no estimator that decodes to that basis can
+beat, scored by the same code as every estimator. It is a floor, not an estimator: no PMU
+measurement enters it.
+
 ``recovery`` counts the failures a user would count, per scenario, over the frames after the
 fault is cleared: a *lost track* (median over the disturbed variables of
 ||x_j - x_hat_j||_2 / ||x_j - x_j,pre||_2 above 1, i.e. worse than holding the pre-fault state)
@@ -60,6 +65,24 @@ def summary(X, X_hat, names, kinds) -> dict:
             out[f"l2rel_dx_{k}"] = float(sel["l2rel_dx"].replace(np.inf, np.nan).mean())
             out[f"rmse_{k}"] = float(sel["rmse"].mean())
     return out
+
+
+def svd_projection(X_train, X_test, energy: float) -> tuple[np.ndarray, int]:
+    """The test states projected onto the training states' SVD basis at energy eta, and its rank.
+
+    ``X_train`` (..., n_vars), ``X_test`` (n, T, n_vars) in physical units; the basis is the one
+    SHRED fits (:func:`estimators.svd.fit_basis`: training standardisation, rank by cumulative
+    energy), so the projection is exactly what a perfect decoder to its coefficients outputs."""
+    from estimators.svd import fit_basis
+
+    basis = fit_basis(np.asarray(X_train, dtype=np.float64), energy)
+    return basis.project(np.asarray(X_test, dtype=np.float64)), basis.rank
+
+
+def svd_floor(X_train, X_test, energy: float, names, kinds) -> dict:
+    """:func:`summary` of the SVD projection of ``X_test`` at eta, with ``svd_rank``: the floor."""
+    X_proj, rank = svd_projection(X_train, X_test, energy)
+    return {**summary(X_test, X_proj, names, kinds), "svd_rank": rank}
 
 
 def _quantile_inf(v, q: float) -> float:

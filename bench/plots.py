@@ -13,7 +13,7 @@ import pandas as pd  # noqa: E402
 
 from grid_models.atomic import atomic_write  # noqa: E402
 
-from .leaderboard import _layout_order, normalise, world_name  # noqa: E402
+from .leaderboard import FLOOR, _layout_order, normalise, row_kind, world_name  # noqa: E402
 from .metrics import CLASSES  # noqa: E402
 
 
@@ -30,6 +30,8 @@ def heatmap(df: pd.DataFrame, path: Path) -> Path | None:
     """l2,rel per variable class (rows) and layout (columns), one panel per estimator."""
     df = headline_world(df)
     ok = df[(df["status"] == "ok") & (df["noise"] == df["noise"].min()) & (df["dropout"] == 0)]
+    if "estimator_name" in ok.columns:  # the floors have a table of their own, not a panel
+        ok = ok[ok["estimator_name"] != FLOOR]
     cols = [c for c in CLASSES if f"l2rel_{c}" in ok.columns]
     ests = list(dict.fromkeys(ok["estimator"]))
     if ok.empty or not cols:
@@ -89,8 +91,12 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
             ax.axis("off")
             continue
         for est in dict.fromkeys(part["estimator"]):
-            sub = part[part["estimator"] == est].groupby("n_pmus")["l2rel"].mean()
-            ax.plot(sub.index, sub.values, marker="o", label=est)
+            rows = part[part["estimator"] == est]
+            sub = rows.groupby("n_pmus")["l2rel"].mean()
+            kind = row_kind(rows.iloc[0])
+            style = {"floor": dict(ls="--", color="0.5", marker=None, lw=1), "baseline": dict(ls=":", marker="s"),
+                     }.get(kind, dict(marker="o"))
+            ax.plot(sub.index, sub.values, label=est + (" (floor)" if kind == "floor" else ""), **style)
         ax.set_xscale("log")
         if log:
             ax.set_yscale("log")

@@ -25,10 +25,11 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
     rebuilt later by ``dsebench report`` still names the run that reproduces its numbers."""
     results_dir = Path(results_dir)
     df = read_results(results_dir)
-    if not (df["status"] == "ok").any():  # nothing to rank: say why instead of an empty board
+    cells = df[df["estimator_name"] != "svd_floor"] if "estimator_name" in df.columns else df
+    if not (cells["status"] == "ok").any():  # nothing to rank: say why instead of an empty board
         errors = df.loc[df["status"] == "error", "error"]
         why = f"; first error: {errors.iloc[0]}" if len(errors) else ""
-        raise DsebenchError(f"{results_dir}: none of the {len(df)} cells succeeded, so no leaderboard was "
+        raise DsebenchError(f"{results_dir}: none of the {len(cells)} cells succeeded, so no leaderboard was "
                             f"written (the cells' results are kept there){why}")
     record = results_dir / RUN_COMMAND
     rebuilt_by = None

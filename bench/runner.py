@@ -20,6 +20,7 @@ keeps every finished cell. A cell that raises is recorded with its error and the
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -79,6 +80,11 @@ def build_estimator(cell: Cell, case):
         built = [make_estimator(m["name"], **m.get("params", {})) for m in members]
         layouts = [layout_buses(lay, case) for lay in spec.layouts] if spec.layouts else None
         return make_estimator("ensemble", members=built, layouts=layouts, **params)
+    if spec.name == "tuned":
+        inner = params.pop("estimator", None)
+        if not isinstance(inner, dict) or "name" not in inner:
+            raise DsebenchError(f"tuned {spec.label!r}: params.estimator must be a table {{name, params}}")
+        return make_estimator("tuned", estimator=make_estimator(inner["name"], **inner.get("params", {})), **params)
     return make_estimator(spec.name, **params)
 
 
@@ -114,6 +120,17 @@ def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_n
 
 
 _WORLDS: dict = {}
+
+
+def world_states(ds, mismatch: float, seed: int, test_idx) -> np.ndarray:
+    """The true test trajectories (n, T, n_vars) of the world ``mismatch`` (no measurements)."""
+    if not mismatch:
+        return np.asarray(ds.X[test_idx], dtype=np.float64)
+    from grid_models.worlds import build_world
+
+    world = build_world(ds, float(mismatch), seed=int(seed), split="test", progress=False)
+    pos = {int(i): j for j, i in enumerate(world.index)}
+    return np.asarray(world.X[[pos[int(i)] for i in test_idx]], dtype=np.float64)
 
 
 def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> list[dict]:
@@ -267,7 +284,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "recover_median_s": rec["recover_median_s"], "recover_p90_s": rec["recover_p90_s"],
             "recovered_share": rec["recovered_share"], "world_hash": world.world_hash if world is not None else "",
             "world_redrawn": int(world.n_redrawn) if world is not None else 0,
-            **est.layout_diagnostics(),
+            **est.layout_diagnostics(), **est.fit_info(), "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
             "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), "status_detail": ""}
@@ -373,7 +390,83 @@ def run_suite(suite: Suite, out_dir, *, only=None, jobs: int = 1, executor: str 
             raise DsebenchError(f"unknown executor {executor!r} (local, dask)")
     finally:
         bar.close()
-    return collect(out, suite, keys=set(keys.values()))
+    floor_keys = write_floors(suite, cells, ds, cells_dir)
+    return collect(out, suite, keys=set(keys.values()) | floor_keys)
+
+
+# ---- floors -------------------------------------------------------------------------------------
+FLOOR_NAME = "svd_floor"
+
+
+def suite_energies(suite: Suite, case=None) -> list[float]:
+    """Every SVD energy eta an estimator of the suite uses (its own, a member's, a search's grid)."""
+    from grid_models.io import load_case
+
+    case = case if case is not None else load_case("ieee39")
+    found: set[float] = set()
+
+    def walk(est):
+        params = est.get_params()
+        if "energy" in params:
+            found.update(float(v) for v in (params["energy"] if isinstance(params["energy"], (list, tuple))
+                                            else [params["energy"]]))
+        for v in params.values():
+            for m in (v if isinstance(v, (list, tuple)) else [v]):
+                if hasattr(m, "get_params"):
+                    walk(m)
+        if isinstance(params.get("grid"), dict) and "energy" in params["grid"]:
+            found.update(float(v) for v in params["grid"]["energy"])
+
+    firsts = {}
+    for c in suite.cells():  # one cell per estimator spec (specs hold dicts: keyed by identity)
+        firsts.setdefault(id(c.estimator), c)
+    for cell in firsts.values():
+        walk(build_estimator(cell, case))
+    return sorted(found)
+
+
+def write_floors(suite: Suite, cells, ds, cells_dir: Path) -> set[str]:
+    """The SVD floor of every eta the suite uses, in every world and at every sweep point of the
+    cells run (its value depends only on the world's test states; it is repeated so that every
+    table holds it). Written beside the cells as ``floor-<key>.json``; returns their keys."""
+    from .metrics import svd_floor
+
+    energies = suite_energies(suite)
+    if not energies:
+        return set()
+    points = {(c.layout, c.noise, c.noise_model, c.dropout, c.mismatch, c.events, c.seed) for c in cells}
+    cap = int(suite.evaluation.get("test_scenarios", 0))
+    test_idx = ds.split_index("test")
+    test_idx = test_idx[:cap] if cap else test_idx
+    X_train = np.asarray(ds.X[ds.split_index("train")], dtype=np.float64)
+    kinds = list(ds.variables["kind"])
+    version = code_version()
+    from grid_models.io import load_case
+
+    case = load_case(ds.manifest["spec"]["case"])
+    scores: dict = {}
+    written = set()
+    for layout, noise, noise_model, dropout, mismatch, events, seed in sorted(points, key=repr):
+        for eta in energies:
+            if (mismatch, seed, eta) not in scores:
+                X_test = world_states(ds, mismatch, seed, test_idx)
+                scores[(mismatch, seed, eta)] = svd_floor(X_train, X_test, eta, ds.variable_names, kinds)
+            row = {"suite": suite.name, "estimator": f"SVD floor (η = {eta:g})", "estimator_name": FLOOR_NAME,
+                   "params": json.dumps({"energy": eta}), "layout": layout, "noise": noise,
+                   "noise_model": noise_model, "dropout": dropout, "mismatch": mismatch, "events": events,
+                   "seed": seed, **scores[(mismatch, seed, eta)], "n_test_scenarios": len(test_idx),
+                   "n_pmus": len(layout_buses(layout, case)), "uses_grid_model": False,
+                   "diverged": 0, "diverged_share": 0.0, "lost_track": 0, "lost_track_share": 0.0,
+                   "failed": 0, "failed_share": 0.0, "dataset_hash": ds.manifest["content_hash"],
+                   "code_version": version, "status": "ok", "error": "", "status_detail": "floor",
+                   **{f"env_{k}": v for k, v in environment().items()}}
+            key = "floor-" + hashlib.sha256(json.dumps([row["estimator"], layout, noise, noise_model, dropout,
+                                                        mismatch, events, seed, row["dataset_hash"], version,
+                                                        cap]).encode()).hexdigest()[:20]
+            row["key"] = key
+            atomic_write(cells_dir / f"{key}.json", lambda p, row=row: Path(p).write_text(json.dumps(_plain(row))))
+            written.add(key)
+    return written
 
 
 def _build_worlds(ds, cells, jobs, progress):

@@ -310,6 +310,17 @@ def _check_params_table(path, where, name, params, known):
             if "name" not in m:
                 _fail(path, f"{member}.name", "missing")
             _check_params_table(path, member, m["name"], m.get("params", {}), known)
+    if name == "tuned":
+        inner = params.get("estimator")
+        where_inner = f"{where}.params.estimator"
+        if not isinstance(inner, dict):
+            _fail(path, where_inner, "must be a table {name, params}: the estimator whose hyperparameters are searched")
+        _check_keys(path, where_inner, inner, {"name", "params"})
+        if "name" not in inner:
+            _fail(path, f"{where_inner}.name", "missing")
+        if inner["name"] in ("tuned", "ensemble"):
+            _fail(path, f"{where_inner}.name", f"a search over {inner['name']!r} is not supported")
+        _check_params_table(path, where_inner, inner["name"], inner.get("params", {}), known)
 
 
 def _check_estimator_params(path, suite, case):

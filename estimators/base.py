@@ -151,6 +151,9 @@ class Estimator(abc.ABC):
 
     name: ClassVar[str] = "estimator"
     needs: ClassVar[frozenset] = frozenset({TRAINING_DATA})
+    #: False for a baseline that ignores the PMU frames (the training mean): the contract suite
+    #: then checks that it really does, instead of that it reacts to them
+    uses_measurements: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs):
         """Guard every subclass's streaming methods: before fit they raise NotFittedError."""
@@ -270,6 +273,11 @@ class Estimator(abc.ABC):
         """Forget the recorded failures (the harness scores one fitted estimator in several worlds)."""
         if hasattr(self, "failures_"):
             self.failures_ = []
+
+    def fit_info(self) -> dict:
+        """Facts about the fit for the results table (the chosen configuration, the SVD rank, a
+        search's cost): flat, JSON-serialisable values. Default: none."""
+        return {}
 
     def layout_diagnostics(self) -> dict:
         """Facts about the PMU layout the estimator found in fit (e.g. observability), for the tables."""

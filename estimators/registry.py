@@ -25,6 +25,9 @@ BUILTINS = {
     "ensemble": "estimators.ensemble:Ensemble",
     "ekf": "estimators.kalman:EKF",
     "ukf": "estimators.kalman:UKF",
+    "mean": "estimators.baselines:Mean",
+    "linear": "estimators.baselines:Linear",
+    "tuned": "estimators.tuned:Tuned",
 }
 
 

@@ -34,7 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import TRAINING_DATA, Estimator, check_rules, in_range
+from .base import TRAINING_DATA, Estimator, InvalidParameter, check_rules, in_range
+from .lagwindow import hold_fill, input_scaler, mean_l2rel, pad_with_first
+from .svd import fit_basis, svd_rank  # noqa: F401  (svd_rank: re-exported, tests import it from here)
 from .window_kernel import WindowKernel
 
 _TORCH = None
@@ -48,36 +50,6 @@ def _torch():
 
         _TORCH = torch
     return _TORCH
-
-
-def svd_rank(eigenvalues: np.ndarray, energy: float) -> int:
-    """Smallest r with sum(sigma_1..r^2) >= energy * sum(sigma^2); eigenvalues in decreasing order."""
-    cum = np.cumsum(eigenvalues) / np.sum(eigenvalues)
-    return int(np.searchsorted(cum, energy - 1e-12) + 1)
-
-
-def mean_l2rel(X: np.ndarray, X_hat: np.ndarray) -> float:
-    """The benchmark's score, 100 * ||x_j - x_hat_j|| / ||x_j|| averaged over the variables j
-    (X, X_hat: (samples, n_vars) in physical units), as ``bench.metrics`` computes it (a test keeps
-    the two equal); for model selection on the validation split. Variables that are 0 throughout
-    (no relative error exists) are left out."""
-    norm = np.sqrt(np.sum(X**2, axis=0))
-    err = np.sqrt(np.sum((X - X_hat) ** 2, axis=0))
-    keep = norm > 0
-    return float(100 * np.mean(err[keep] / norm[keep]))
-
-
-def hold_fill(Z: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """Replace NaN by the last valid value along time (axis -2), else by ``fallback`` (per channel)."""
-    Z = np.array(Z, dtype=np.float64, copy=True)
-    bad = np.isnan(Z)
-    if not bad.any():
-        return Z
-    T = Z.shape[-2]
-    idx = np.where(~bad, np.arange(T)[:, None], -1)
-    np.maximum.accumulate(idx, axis=-2, out=idx)
-    filled = np.take_along_axis(Z, np.maximum(idx, 0), axis=-2)
-    return np.where(idx < 0, np.broadcast_to(fallback, Z.shape), filled)
 
 
 def _native_bf16(device) -> bool:
@@ -204,12 +176,8 @@ class SHRED(Estimator):
 
     def _prepare_inputs(self, Z):
         """Hold-fill NaN, standardise, pad each scenario with its first frame: (n, T + L - 1, C) float32."""
-        Zf = hold_fill(Z, self.z_mean_)
-        Zs = (Zf - self.z_mean_) / self.z_std_
-        L = self._lags
-        if L > 1:
-            Zs = np.concatenate([np.repeat(Zs[:, :1], L - 1, axis=1), Zs], axis=1)
-        return Zs.astype(np.float32)
+        Zs = (hold_fill(Z, self.z_mean_) - self.z_mean_) / self.z_std_
+        return pad_with_first(Zs, self._lags).astype(np.float32)
 
     def _targets(self, X):
         Xs = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_std_
@@ -242,137 +210,55 @@ class SHRED(Estimator):
             ("threads", self.threads is None or in_range(self.threads, 1, integer=True), "None or an integer >= 1"),
         ])
 
+    def _check_data(self, train, val):
+        """A lag window must fit in a scenario (else every window would be padding)."""
+        for name, data in (("training", train), ("validation", val)):
+            if data is not None and self._lags > data.Z.shape[1]:
+                raise InvalidParameter("lags", f"{type(self).__name__}: lags = {self._lags} frames is longer than "
+                                               f"the {name} scenarios ({data.Z.shape[1]} frames)")
+
     def _fit(self, problem, train, val, seed):
-        torch = _torch()
-        if self.threads:
-            torch.set_num_threads(int(self.threads))
-        torch.manual_seed(seed)
-        rng = np.random.default_rng(seed)
-        Z, X = np.asarray(train.Z, dtype=np.float64), np.asarray(train.X, dtype=np.float64)
-        n, T, C = Z.shape
-        self.z_mean_ = np.nan_to_num(np.nanmean(Z.reshape(-1, C), axis=0))
-        z_std = np.nan_to_num(np.nanstd(Z.reshape(-1, C), axis=0))
-        self.z_std_ = np.where(z_std > 1e-12, z_std, 1.0)
-        flat = X.reshape(-1, X.shape[2])
-        self.x_mean_ = flat.mean(axis=0)
-        x_std = flat.std(axis=0)
-        self.x_std_ = np.where(x_std > 1e-12, x_std, 1.0)
-        xs = (flat - self.x_mean_) / self.x_std_
-        evals, evecs = np.linalg.eigh(xs.T @ xs)  # Gram matrix: the SVD's right factor and sigma^2
-        order = np.argsort(evals)[::-1]
-        evals, evecs = np.clip(evals[order], 0, None), evecs[:, order]
-        self.rank_ = svd_rank(evals, self.energy)
-        self.basis_ = evecs[:, : self.rank_]  # (n_vars, r), orthonormal
-        self.singular_values_ = np.sqrt(evals[: self.rank_])
+        self._check_data(train, val)
+        self._training = _Training(self, train, val, seed)
+        self._training.advance(int(self.epochs))
+        self._training.finish()
 
-        dev = self._device()
-        # "auto": bf16 autocast where the device computes it natively (1.5x faster LSTM training
-        # on this project's CPUs), float32 elsewhere; inference is always float32
-        bf16 = (self.train_precision == "bf16") or (self.train_precision == "auto" and _native_bf16(dev))
-        net = _build_net(C, self.rank_, self._lags, self.hidden_size, self.num_layers, tuple(self.decoder_sizes),
-                         self.dropout, self.recurrent).to(dev)
-        opt = torch.optim.AdamW(net.parameters(), lr=self.lr, weight_decay=self.weight_decay)
-        zt = torch.from_numpy(self._prepare_inputs(Z)).to(dev)
-        yt = torch.from_numpy(self._targets(X)).to(dev)
-        if val is not None:
-            zv = torch.from_numpy(self._prepare_inputs(val.Z)).to(dev)
-            yv = torch.from_numpy(self._targets(val.X)).to(dev)
-            nv, Tv = val.Z.shape[:2]
-            val_idx = np.arange(nv * Tv)
-            if self.val_windows and len(val_idx) > self.val_windows:
-                val_idx = np.sort(rng.choice(len(val_idx), self.val_windows, replace=False))
-            x_val = np.asarray(val.X, dtype=np.float64).reshape(nv * Tv, -1)[val_idx]  # physical units
-            val_idx = torch.from_numpy(val_idx).to(dev)
-        L = self._lags
-        offsets = torch.arange(L, device=dev)
+    # ---- training in stages (the tuning search's budget rungs) -------------------------------
+    def start_training(self, problem, train, val=None, *, seed: int = 0) -> "SHRED":
+        """Begin a fit that :meth:`train_more` continues and :meth:`finish_training` ends: the
+        successive-halving search (``estimators.tuned``) trains its candidates to a small budget,
+        keeps the better half and continues those. With the constant learning-rate schedule,
+        starting, training to ``e1`` epochs, then to ``e2``, and finishing gives exactly what
+        ``fit`` with ``epochs = e2`` gives (the same windows, steps and early stopping)."""
+        self.check_params()
+        self.problem_ = problem
+        self.seed_ = int(seed)
+        self._check_data(train, val)
+        self._training = _Training(self, train, val, int(seed))
+        return self
 
-        # an exponential moving average of the weights over the optimiser's steps is validated
-        # (and usually kept) beside the raw weights: the raw weights' l2rel swings by a third from
-        # one epoch to the next at a steadily falling loss, the average's does not (docs/estimators.md)
-        swa = torch.optim.swa_utils
-        ema = (swa.AveragedModel(net, multi_avg_fn=swa.get_ema_multi_avg_fn(float(self.ema_decay)))
-               if self.ema_decay else None)
-        scored = ema.module if ema is not None else net
+    def resumable(self) -> bool:
+        """Whether :meth:`train_more` reproduces a longer fit (not under the cosine schedule,
+        whose rate depends on the total number of epochs)."""
+        return self.lr_schedule == "constant"
 
-        def forward(xb, model=net):  # a network's output in float32, under bf16 autocast when chosen
-            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
-                return model(xb).float()
+    def train_more(self, until_epoch: int) -> float:
+        """Train up to ``until_epoch`` epochs in all (or until early stopping); return the best
+        validation score so far (mean l2,rel [%], or the loss with ``select_on="loss"``)."""
+        return self._training.advance(int(until_epoch))
 
-        def validate(model):  # (coefficient MSE, mean l2rel [%]) of a model on the validation windows
-            model.eval()
-            with torch.no_grad():
-                vl, coeffs = 0.0, []
-                for k in range(0, len(val_idx), 4096):
-                    xb, yb = batch(zv, yv, val_idx[k:k + 4096], Tv)
-                    out = forward(xb, model)
-                    vl += float(torch.sum(torch.mean((out - yb) ** 2, dim=1)))
-                    coeffs.append(out.cpu().numpy())
-            return vl / len(val_idx), mean_l2rel(x_val, self._decode(np.concatenate(coeffs).astype(np.float64)))
+    def finish_training(self) -> "SHRED":
+        """Keep the best weights of the run and free its training data."""
+        self._training.finish()
+        return self
 
-        def batch(zp, y, flat_idx, T_):
-            s, t = flat_idx // T_, flat_idx % T_
-            windows = zp[s[:, None], t[:, None] + offsets]  # (B, L, C): inside one scenario by construction
-            return windows, y[s, t]
+    def training_stopped(self) -> bool:
+        """Early stopping ended the run: more epochs would change nothing."""
+        return self._training.stopped
 
-        n_windows = n * T
-        per_epoch = max(self.batch_size, int(round(self.window_fraction * n_windows)))
-        steps_per_epoch = -(-per_epoch // self.batch_size)
-        n_steps = int(self.epochs) * steps_per_epoch
-        sched = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=n_steps)
-                 if self.lr_schedule == "cosine" else None)
-        gen = torch.Generator().manual_seed(seed)
-        # the raw weights are a candidate until the average has had 5 memory lengths of
-        # 1/(1 - decay) steps: after that under 1 % of it is the start of training, and the second
-        # validation pass is not worth its time (0.6 s of the 4 s an A1 epoch takes on 2 cores)
-        raw_until = 5.0 / (1.0 - float(self.ema_decay)) if ema is not None else 0.0
-        best, best_loss, best_score, bad_epochs = None, np.inf, np.inf, 0
-        history = []
-        t0 = time.perf_counter()
-        for epoch in range(int(self.epochs)):
-            net.train()
-            pick = torch.randperm(n_windows, generator=gen)[:per_epoch].to(dev)
-            total = 0.0
-            for k in range(0, per_epoch, self.batch_size):
-                xb, yb = batch(zt, yt, pick[k:k + self.batch_size], T)
-                loss = torch.mean((forward(xb) - yb) ** 2)
-                opt.zero_grad()
-                loss.backward()
-                opt.step()
-                if ema is not None:
-                    ema.update_parameters(net)
-                if sched is not None:
-                    sched.step()
-                total += loss.item() * len(xb)
-            train_loss = total / per_epoch
-            if val is None:
-                history.append((epoch, train_loss, np.nan, np.nan, np.nan, np.nan))
-                best = copy.deepcopy(scored.state_dict())
-                self.selected_ = {"epoch": epoch, "weights": "average" if ema is not None else "raw"}
-                continue
-            # candidates: the averaged weights and, early on, the raw ones too (the average lags
-            # behind in a short training: a few hundred steps leave it near the first weights)
-            steps = (epoch + 1) * steps_per_epoch  # taken so far
-            scores = [validate(scored)] + ([validate(net)] if steps <= raw_until else [])
-            val_loss, val_l2rel = scores[0]
-            raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
-            history.append((epoch, train_loss, val_loss, val_l2rel, *raw))
-            for name, model, (c_loss, c_l2rel) in zip(("average", "raw"), (scored, net), scores):
-                score = c_l2rel if self.select_on == "l2rel" else c_loss
-                if score < best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
-                    best_score = score
-                    best = {k: v.detach().clone() for k, v in model.state_dict().items()}
-                    self.selected_ = {"epoch": epoch, "weights": name if ema is not None else "raw"}
-            if val_loss < best_loss - 1e-12:  # the loss, smooth where the l2rel is not, says when to stop
-                best_loss, bad_epochs = val_loss, 0
-            else:
-                bad_epochs += 1
-                if bad_epochs >= self.patience:
-                    break
-        scored.load_state_dict(best)  # the averaged model's module and the raw net: one architecture
-        scored.eval()
-        self.net_ = scored.to("cpu")
-        self.history_ = np.array(history, dtype=float)
-        self.fit_seconds_ = time.perf_counter() - t0
+    def fit_info(self):
+        return {"svd_rank": int(self.rank_), "epochs_run": int(len(self.history_)),
+                "selected_epoch": int(self.selected_["epoch"])}
 
     # ---- inference --------------------------------------------------------------------------------
     def _decode(self, coeffs: np.ndarray) -> np.ndarray:
@@ -393,6 +279,7 @@ class SHRED(Estimator):
     def __getstate__(self):
         state = dict(self.__dict__)
         state.pop("_kernel", None)  # numba typed lists do not pickle; rebuilt on the next init_state
+        state.pop("_training", None)  # an unfinished run's tensors and optimiser are not the fit
         return state
 
     def step(self, state, z_t):
@@ -456,6 +343,168 @@ class SHRED(Estimator):
         net.load_state_dict(torch.load(directory / "weights.pt", weights_only=True))
         net.eval()
         self.net_ = net
+
+
+class _Training:
+    """One SHRED/SDN training run, resumable epoch by epoch (see :meth:`SHRED.start_training`).
+
+    Holds the network, the optimiser, the weight average, the random streams, the best weights
+    so far and the early-stopping count; :meth:`advance` runs epochs, :meth:`finish` puts the
+    best weights into the estimator and drops the training tensors."""
+
+    def __init__(self, est: SHRED, train, val, seed: int):
+        torch = _torch()
+        self.est = est
+        if est.threads:
+            torch.set_num_threads(int(est.threads))
+        torch.manual_seed(seed)
+        rng = np.random.default_rng(seed)
+        Z, X = np.asarray(train.Z, dtype=np.float64), np.asarray(train.X, dtype=np.float64)
+        n, T, C = Z.shape
+        est.z_mean_, est.z_std_ = input_scaler(Z)
+        svd = fit_basis(X, est.energy)
+        est.x_mean_, est.x_std_, est.basis_ = svd.x_mean, svd.x_std, svd.basis
+        est.rank_, est.singular_values_ = svd.rank, svd.singular_values
+
+        dev = self.dev = est._device()
+        # "auto": bf16 autocast where the device computes it natively (1.5x faster LSTM training
+        # on this project's CPUs), float32 elsewhere; inference is always float32
+        self.bf16 = (est.train_precision == "bf16") or (est.train_precision == "auto" and _native_bf16(dev))
+        self.net = _build_net(C, est.rank_, est._lags, est.hidden_size, est.num_layers, tuple(est.decoder_sizes),
+                              est.dropout, est.recurrent).to(dev)
+        self.opt = torch.optim.AdamW(self.net.parameters(), lr=est.lr, weight_decay=est.weight_decay)
+        self.zt = torch.from_numpy(est._prepare_inputs(Z)).to(dev)
+        self.yt = torch.from_numpy(est._targets(X)).to(dev)
+        self.has_val = val is not None
+        if val is not None:
+            self.zv = torch.from_numpy(est._prepare_inputs(val.Z)).to(dev)
+            self.yv = torch.from_numpy(est._targets(val.X)).to(dev)
+            nv, self.Tv = val.Z.shape[:2]
+            val_idx = np.arange(nv * self.Tv)
+            if est.val_windows and len(val_idx) > est.val_windows:
+                val_idx = np.sort(rng.choice(len(val_idx), est.val_windows, replace=False))
+            self.x_val = np.asarray(val.X, dtype=np.float64).reshape(nv * self.Tv, -1)[val_idx]  # physical units
+            self.val_idx = torch.from_numpy(val_idx).to(dev)
+        self.offsets = torch.arange(est._lags, device=dev)
+        self.T = T
+        # an exponential moving average of the weights over the optimiser's steps is validated
+        # (and usually kept) beside the raw weights: the raw weights' l2rel swings by a third from
+        # one epoch to the next at a steadily falling loss, the average's does not (docs/estimators.md)
+        swa = torch.optim.swa_utils
+        self.ema = (swa.AveragedModel(self.net, multi_avg_fn=swa.get_ema_multi_avg_fn(float(est.ema_decay)))
+                    if est.ema_decay else None)
+        self.scored = self.ema.module if self.ema is not None else self.net
+        self.n_windows = n * T
+        self.per_epoch = max(est.batch_size, int(round(est.window_fraction * self.n_windows)))
+        self.steps_per_epoch = -(-self.per_epoch // est.batch_size)
+        n_steps = int(est.epochs) * self.steps_per_epoch
+        self.sched = (torch.optim.lr_scheduler.CosineAnnealingLR(self.opt, T_max=n_steps)
+                      if est.lr_schedule == "cosine" else None)
+        self.gen = torch.Generator().manual_seed(seed)
+        # the raw weights are a candidate until the average has had 5 memory lengths of
+        # 1/(1 - decay) steps: after that under 1 % of it is the start of training, and the second
+        # validation pass is not worth its time (0.6 s of the 4 s an A1 epoch takes on 2 cores)
+        self.raw_until = 5.0 / (1.0 - float(est.ema_decay)) if self.ema is not None else 0.0
+        self.best, self.best_loss, self.best_score, self.bad_epochs = None, np.inf, np.inf, 0
+        self.history, self.epoch, self.stopped, self.seconds = [], 0, False, 0.0
+        self.rng_state = self._rng_state()
+
+    def _rng_state(self):
+        """torch's global random state (dropout draws from it), kept per run: the search trains
+        several runs in turn, and each must draw as if it ran alone."""
+        torch = _torch()
+        return (torch.get_rng_state(), torch.cuda.get_rng_state_all() if self.dev.type == "cuda" else None)
+
+    def _set_rng_state(self, state):
+        torch = _torch()
+        torch.set_rng_state(state[0])
+        if state[1] is not None:
+            torch.cuda.set_rng_state_all(state[1])
+
+    def _forward(self, xb, model):  # a network's output in float32, under bf16 autocast when chosen
+        torch = _torch()
+        with torch.autocast(self.dev.type, dtype=torch.bfloat16, enabled=self.bf16):
+            return model(xb).float()
+
+    def _batch(self, zp, y, flat_idx, T_):
+        s, t = flat_idx // T_, flat_idx % T_
+        windows = zp[s[:, None], t[:, None] + self.offsets]  # (B, L, C): inside one scenario by construction
+        return windows, y[s, t]
+
+    def _validate(self, model):  # (coefficient MSE, mean l2rel [%]) of a model on the validation windows
+        torch = _torch()
+        model.eval()
+        with torch.no_grad():
+            vl, coeffs = 0.0, []
+            for k in range(0, len(self.val_idx), 4096):
+                xb, yb = self._batch(self.zv, self.yv, self.val_idx[k:k + 4096], self.Tv)
+                out = self._forward(xb, model)
+                vl += float(torch.sum(torch.mean((out - yb) ** 2, dim=1)))
+                coeffs.append(out.cpu().numpy())
+        x_hat = self.est._decode(np.concatenate(coeffs).astype(np.float64))
+        return vl / len(self.val_idx), mean_l2rel(self.x_val, x_hat)
+
+    def advance(self, until: int) -> float:
+        """Run epochs until ``until`` have run in all or early stopping ends the run; return the
+        best validation score so far (inf without validation data)."""
+        torch = _torch()
+        est, net, ema = self.est, self.net, self.ema
+        t0 = time.perf_counter()
+        self._set_rng_state(self.rng_state)
+        while self.epoch < until and not self.stopped:
+            epoch = self.epoch
+            self.epoch += 1
+            net.train()
+            pick = torch.randperm(self.n_windows, generator=self.gen)[:self.per_epoch].to(self.dev)
+            total = 0.0
+            for k in range(0, self.per_epoch, est.batch_size):
+                xb, yb = self._batch(self.zt, self.yt, pick[k:k + est.batch_size], self.T)
+                loss = torch.mean((self._forward(xb, net) - yb) ** 2)
+                self.opt.zero_grad()
+                loss.backward()
+                self.opt.step()
+                if ema is not None:
+                    ema.update_parameters(net)
+                if self.sched is not None:
+                    self.sched.step()
+                total += loss.item() * len(xb)
+            train_loss = total / self.per_epoch
+            if not self.has_val:
+                self.history.append((epoch, train_loss, np.nan, np.nan, np.nan, np.nan))
+                self.best = copy.deepcopy(self.scored.state_dict())
+                est.selected_ = {"epoch": epoch, "weights": "average" if ema is not None else "raw"}
+                continue
+            # candidates: the averaged weights and, early on, the raw ones too (the average lags
+            # behind in a short training: a few hundred steps leave it near the first weights)
+            steps = (epoch + 1) * self.steps_per_epoch  # taken so far
+            scores = [self._validate(self.scored)] + ([self._validate(net)] if steps <= self.raw_until else [])
+            val_loss, val_l2rel = scores[0]
+            raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
+            self.history.append((epoch, train_loss, val_loss, val_l2rel, *raw))
+            for name, model, (c_loss, c_l2rel) in zip(("average", "raw"), (self.scored, net), scores):
+                score = c_l2rel if est.select_on == "l2rel" else c_loss
+                if score < self.best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
+                    self.best_score = score
+                    self.best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+                    est.selected_ = {"epoch": epoch, "weights": name if ema is not None else "raw"}
+            if val_loss < self.best_loss - 1e-12:  # the loss, smooth where the l2rel is not, says when to stop
+                self.best_loss, self.bad_epochs = val_loss, 0
+            else:
+                self.bad_epochs += 1
+                if self.bad_epochs >= est.patience:
+                    self.stopped = True
+        self.rng_state = self._rng_state()
+        self.seconds += time.perf_counter() - t0
+        return float(self.best_score)
+
+    def finish(self) -> None:
+        est = self.est
+        self.scored.load_state_dict(self.best)  # the averaged model's module and the raw net: one architecture
+        self.scored.eval()
+        est.net_ = self.scored.to("cpu")
+        est.history_ = np.array(self.history, dtype=float)
+        est.fit_seconds_ = self.seconds
+        est.__dict__.pop("_training", None)  # the training tensors and optimiser go with it
 
 
 class SDN(SHRED):

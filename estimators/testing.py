@@ -184,7 +184,10 @@ def check_causal(est, data):
     a, b = e.estimate(z, sc), e.estimate(z2, sc)
     assert np.allclose(a[: t + 1], b[: t + 1], rtol=1e-9, atol=1e-12), \
         "changing measurements after t changed the estimate at or before t"
-    assert not np.allclose(a[t + 1:], b[t + 1:]), "the estimate ignores the measurements"
+    if e.uses_measurements:
+        assert not np.allclose(a[t + 1:], b[t + 1:]), "the estimate ignores the measurements"
+    else:  # a declared baseline that ignores them (the training mean) must really ignore them
+        assert np.allclose(a, b, rtol=1e-9, atol=1e-12), "uses_measurements is False, yet the estimate depends on them"
 
 
 def check_nan_tolerated(est, data):

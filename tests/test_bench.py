@@ -52,7 +52,9 @@ def test_shipped_suites_load():
     assert {"smoke", "paper-pmu-count", "paper-placement", "paper-noise", "full"} <= names
     for n in names:
         assert load_suite(n).cells()
-    assert len(load_suite("paper-pmu-count").cells()) == 32
+    assert len(load_suite("paper-pmu-count").cells()) == 64  # 8 estimators (2 baselines, 2 searches) x A1..A8
+    for n in names:  # every shipped suite carries the baselines
+        assert {"mean", "linear"} <= {e.name for e in load_suite(n).estimators}, n
 
 
 @pytest.mark.parametrize("text, message", [
@@ -160,7 +162,11 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     df = read_results(out)
     assert (out / "results.csv").exists()
     ok = df[df["status"] == "ok"]
-    assert set(ok["estimator"]) == {"SDN", "EKF"} and (ok["l2rel"] > 0).all()
+    assert set(ok["estimator"]) == {"SDN", "EKF", "SVD floor (η = 0.99)"} and (ok["l2rel"] > 0).all()
+    floor = ok[ok["estimator_name"] == "svd_floor"]
+    assert set(floor["layout"]) == set(ok["layout"]) and (floor["svd_rank"] > 0).all()
+    sdn = ok[ok["estimator"] == "SDN"]
+    assert (floor["l2rel"].min() < sdn["l2rel"].min()) and (sdn["svd_rank"] == floor["svd_rank"].iloc[0]).all()
     broken = df[df["estimator"] == "broken"]
     assert (broken["status"] == "error").all() and broken["error"].str.contains("bogus").all()
     for col in ("fit_s", "latency_p50_ms", "latency_p99_ms", "diverged", "lost_track", "recover_median_s",
@@ -171,7 +177,9 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     md = (lb / "tiny.md").read_text()
     for heading in ("## Mean ℓ2,rel [%]", "## Mean ℓ2,rel of Δx [%]", "per variable class",
                     "Failures: divergences, lost tracks", "Observability of each layout", "Per-step latency",
-                    "grid ≠ design model (mismatch 0.05)", "the paper's world", "Reproduce: `dsebench run"):
+                    "grid ≠ design model (mismatch 0.05)", "the paper's world", "Reproduce: `dsebench run",
+                    "SVD floor (η = 0.99): floor, not an estimator", "EKF (model and events known)",
+                    "Best deployable estimator per layout"):
         assert heading in md
     assert (lb / "tiny-heatmap.png").exists() and (lb / "tiny-reconstruction.png").exists()
 
@@ -198,7 +206,8 @@ def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, m
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(lb), "--json"]) == 2
     err = capsys.readouterr().err
     assert "none of the 1 cells succeeded" in err and "fails on purpose" in err and "Traceback" not in err
-    assert read_results(out)["status"].tolist() == ["error"]  # the cell's record is kept
+    kept = read_results(out)
+    assert kept.loc[kept["estimator_name"] == "sdn", "status"].tolist() == ["error"]  # the cell's record is kept
     assert not (lb / "bad.md").exists()
 
 

@@ -179,13 +179,21 @@ def test_scoring_several_worlds_from_one_fit_equals_separate_cells(tmp_path, mon
     monkeypatch.setattr(runner, "_fit_now", lambda *a: fits.append(a[0].estimator.label) or real(*a))
     together = runner.run_suite(load_suite(str(_suite(tmp_path, "all"))), tmp_path / "all", progress=False)
     assert sorted(fits) == ["EKF", "SDN"]  # one fit per estimator for its four worlds
+    floors = together[together["estimator_name"] == "svd_floor"]
+    together = together[together["estimator_name"] != "svd_floor"]
     assert len(together) == 8 and (together["status"] == "ok").all()
+    # the floor depends on the world's grid, not on what estimators are told
+    for m in (0.0, 0.05):
+        at = floors[floors["mismatch"] == m]
+        assert set(at["events"]) == {"oracle", "breakers"} and at["l2rel"].nunique() == 1
+    assert floors.loc[floors["mismatch"] > 0, "l2rel"].iloc[0] != floors.loc[floors["mismatch"] == 0, "l2rel"].iloc[0]
     cols = ["l2rel", "l2rel_dx", "diverged", "lost_track"]
     for m in (0.0, 0.05):
         for ev in ("oracle", "breakers"):
             runner._CACHE.clear()
             alone = runner.run_suite(load_suite(str(_suite(tmp_path, f"one{m}{ev}", f"[{m}]", f'["{ev}"]'))),
                                      tmp_path / f"one-{m}-{ev}", progress=False)
+            alone = alone[alone["estimator_name"] != "svd_floor"]
             part = together[(together["mismatch"] == m) & (together["events"] == ev)]
             np.testing.assert_array_equal(part[cols].to_numpy(float), alone[cols].to_numpy(float))
 
@@ -193,6 +201,7 @@ def test_scoring_several_worlds_from_one_fit_equals_separate_cells(tmp_path, mon
 def test_a_later_run_that_adds_a_world_reuses_the_saved_fits(tmp_path, monkeypatch):
     out = tmp_path / "out"
     first = runner.run_suite(load_suite(str(_suite(tmp_path, "w1", "[0.0]", '["oracle"]'))), out, progress=False)
+    first = first[first["estimator_name"] != "svd_floor"]
     assert (first["status"] == "ok").all() and len(list((out / "fits").iterdir())) == 2
     real = runner.build_estimator
 
@@ -205,6 +214,7 @@ def test_a_later_run_that_adds_a_world_reuses_the_saved_fits(tmp_path, monkeypat
     runner._CACHE.clear()
     both = runner.run_suite(load_suite(str(_suite(tmp_path, "w2", "[0.0]", '["oracle", "breakers"]'))), out,
                             progress=False)
+    both = both[both["estimator_name"] != "svd_floor"]
     assert len(both) == 4 and (both["status"] == "ok").all()
     old = both[both["events"] == "oracle"].set_index("estimator")["l2rel"]
     assert (old == first.set_index("estimator")["l2rel"]).all()

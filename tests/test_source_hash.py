@@ -45,6 +45,8 @@ def test_docs_tests_perf_suites_and_pycache_keep_the_hash(tree):
     edit(tree / "docs" / "suites.md")
     edit(tree / "tests" / "test_bench.py")
     edit(next((tree / "bench" / "perf").glob("*.py")))
+    for renderer in ("leaderboard.py", "plots.py", "report.py", "compare.py"):  # they only render stored cells
+        edit(tree / "bench" / renderer)
     (tree / "bench" / "perf" / "new_benchmark.py").write_text("print('fast')\n")
     edit(next((tree / "bench" / "suites").glob("*.toml")), "\n# a comment\n")
     (tree / "estimators" / "__pycache__").mkdir(exist_ok=True)

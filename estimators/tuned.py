@@ -1,0 +1,200 @@
+"""A hyperparameter search selected on the validation split only: ``Tuned(SHRED(), grid, budget)``.
+
+Every configuration of ``grid`` (the product of its lists) is a candidate. Without a ``budget``
+each is fitted once and the best on validation kept. With a ``budget`` ({name: rungs}, e.g.
+``{"epochs": [15, 45, 90]}``) the search is successive halving (Jamieson & Talwalkar 2016, the
+inner loop of Hyperband): all candidates are trained to the first rung, the better
+``keep`` share of them (by the validation score) continues to the next, and so on; the best at
+the last rung wins. Candidates that can train in stages (SHRED and SDN under the constant
+learning-rate schedule: :meth:`estimators.shred.SHRED.start_training`) continue where they
+stopped, which gives exactly the fit a fresh run to that rung would; others are refitted with
+the rung's value. A candidate that early stopping ended stays at its score.
+
+The score is the benchmark's mean l2,rel on validation windows (physical units, so candidates of
+different SVD ranks compare fairly). No test data is seen. ``search_`` records every evaluation;
+``best_params_`` the winner's configuration; ``search_cpu_s_`` the search's CPU time (process
+time, all threads), its cost.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+
+import numpy as np
+
+from grid_models.errors import DsebenchError
+
+from .base import Estimator, InvalidParameter
+from .lagwindow import mean_l2rel
+
+
+class Tuned(Estimator):
+    """The best configuration of ``estimator`` over ``grid`` on the validation split.
+
+    ``estimator``: an unfitted estimator (its other hyperparameters are kept); ``grid``:
+    {hyperparameter: [values]}; ``budget``: None, or {hyperparameter: increasing rungs} searched
+    by successive halving; ``keep``: the share of candidates that goes on to the next rung.
+    """
+
+    name = "tuned"
+
+    def __init__(self, estimator=None, grid=None, budget=None, keep=0.5):
+        self.estimator = estimator
+        self.grid = grid
+        self.budget = budget
+        self.keep = keep
+
+    @property
+    def needs(self):
+        return self.estimator.needs if isinstance(self.estimator, Estimator) else frozenset()
+
+    @property
+    def uses_measurements(self):
+        return getattr(self.estimator, "uses_measurements", True)
+
+    def skip_reason(self, problem):
+        return self.estimator.skip_reason(problem)
+
+    # ---- the search space ------------------------------------------------------------------------
+    def _budget(self):
+        if not self.budget:
+            return None, [None]
+        (name, rungs), = self.budget.items()
+        return name, list(rungs)
+
+    def candidates(self) -> list[dict]:
+        """The configurations of ``grid``, in the order of its keys and values."""
+        grid = self.grid or {}
+        keys = list(grid)
+        return [dict(zip(keys, values)) for values in itertools.product(*(grid[k] for k in keys))]
+
+    def check_params(self):
+        if not isinstance(self.estimator, Estimator):
+            raise InvalidParameter("estimator", f"Tuned: estimator must be an Estimator, not {self.estimator!r}")
+        names = self.estimator._param_names()
+        if not isinstance(self.grid, dict) or not self.grid:
+            raise InvalidParameter("grid", f"Tuned: grid must be a non-empty table {{hyperparameter: [values]}}, "
+                                           f"not {self.grid!r}")
+        for k, values in self.grid.items():
+            if k not in names:
+                raise InvalidParameter(f"grid.{k}", f"Tuned: {type(self.estimator).__name__} has no hyperparameter "
+                                                    f"{k!r} (it has: {', '.join(names)})")
+            if not isinstance(values, (list, tuple)) or not values:
+                raise InvalidParameter(f"grid.{k}", f"Tuned: grid.{k} must be a non-empty list, not {values!r}")
+        if self.budget is not None:
+            if not isinstance(self.budget, dict) or len(self.budget) != 1:
+                raise InvalidParameter("budget", f"Tuned: budget must be one {{hyperparameter: [rungs]}}, "
+                                                 f"not {self.budget!r}")
+            (k, rungs), = self.budget.items()
+            if k not in names or k in self.grid:
+                raise InvalidParameter(f"budget.{k}", f"Tuned: budget.{k} must be a hyperparameter of "
+                                                      f"{type(self.estimator).__name__} that grid does not sweep")
+            if (not isinstance(rungs, (list, tuple)) or not rungs
+                    or any(not isinstance(r, (int, float)) or isinstance(r, bool) for r in rungs)
+                    or list(rungs) != sorted(set(rungs))):
+                raise InvalidParameter(f"budget.{k}", f"Tuned: budget.{k} must be a strictly increasing list of "
+                                                      f"numbers, not {rungs!r}")
+        if not isinstance(self.keep, (int, float)) or isinstance(self.keep, bool) or not 0 < self.keep <= 1:
+            raise InvalidParameter("keep", f"Tuned: keep must be a share in (0, 1], not {self.keep!r}")
+        name, rungs = self._budget()
+        for cfg in self.candidates():  # every candidate's values are valid (eta in (0, 1], ...)
+            for rung in rungs:
+                e = self.estimator.clone().set_params(**cfg, **({name: rung} if name else {}))
+                try:
+                    e.check_params()
+                except InvalidParameter as exc:
+                    where = f"grid.{exc.param}" if exc.param in cfg else (f"budget.{exc.param}" if exc.param == name
+                                                                          else f"estimator.params.{exc.param}")
+                    raise InvalidParameter(where, f"Tuned: {exc}") from None
+
+    # ---- fitting ---------------------------------------------------------------------------------
+    def _fit(self, problem, train, val, seed):
+        if val is None:
+            raise DsebenchError("Tuned selects on the validation split: fit(problem, train, val) needs val")
+        cpu0 = time.process_time()
+        name, rungs = self._budget()
+        alive = [{"params": cfg, "est": None, "score": np.inf, "stopped": False} for cfg in self.candidates()]
+        search = []
+        for r, rung in enumerate(rungs):
+            for c in alive:
+                params = {**c["params"], **({name: rung} if name else {})}
+                c["score"], c["stopped"], c["est"] = self._train(c, params, problem, train, val, seed, name, rung)
+                c["reached"] = params
+                search.append({"params": params, "val_l2rel": float(c["score"])})
+            if r < len(rungs) - 1:  # successive halving: the better share goes on
+                alive.sort(key=lambda c: c["score"])
+                alive = alive[:max(1, math.ceil(self.keep * len(alive)))]
+        best = min(alive, key=lambda c: c["score"])
+        est = best["est"]
+        if hasattr(est, "_training"):
+            est.finish_training()
+        for c in alive:  # the other finalists' training tensors go now, not at the next collection
+            if c is not best and hasattr(c["est"], "_training"):
+                c["est"].__dict__.pop("_training", None)
+        self.best_ = est
+        self.best_params_ = dict(best["reached"])
+        self.search_ = search
+        self.search_cpu_s_ = time.process_time() - cpu0
+
+    def _train(self, c, params, problem, train, val, seed, name, rung):
+        """(validation score, stopped, estimator) of candidate ``c`` trained to ``params``."""
+        est = c["est"]
+        staged = (name is not None and hasattr(self.estimator, "start_training")
+                  and self.estimator.clone().set_params(**params).resumable())
+        if staged:
+            if est is None:  # the run's total budget: the last rung (what a fresh fit would be given)
+                est = self.estimator.clone().set_params(**{**params, name: self._budget()[1][-1]})
+                est.start_training(problem, train, val, seed=seed)
+            if c["stopped"]:
+                return c["score"], True, est
+            score = est.train_more(int(rung))
+            est.set_params(**{name: rung})  # its hyperparameters say what it was trained to
+            return score, est.training_stopped(), est
+        est = self.estimator.clone().set_params(**params).fit(problem, train, val, seed=seed)
+        X_hat = est.estimate_many(val.Z, val.events)
+        n, T = val.X.shape[:2]
+        return mean_l2rel(val.X.reshape(n * T, -1), X_hat.reshape(n * T, -1)), False, est
+
+    # ---- streaming: the winner's -------------------------------------------------------------------
+    def init_state(self, events=None):
+        self.check_fitted()
+        return self.best_.init_state(events)
+
+    def step(self, state, z_t):
+        return self.best_.step(state, z_t)
+
+    def estimate(self, Z, events=None):
+        self.check_fitted()
+        return self.best_.estimate(Z, events)
+
+    def estimate_many(self, Z, events=None):
+        self.check_fitted()
+        return self.best_.estimate_many(Z, events)
+
+    def failures(self):
+        return self.best_.failures() if hasattr(self, "best_") else []
+
+    def reset_failures(self):
+        if hasattr(self, "best_"):
+            self.best_.reset_failures()
+
+    def layout_diagnostics(self):
+        return self.best_.layout_diagnostics()
+
+    def fit_info(self):
+        return {**self.best_.fit_info(), "selected_params": json.dumps(self.best_params_, sort_keys=True),
+                "search_cpu_s": float(self.search_cpu_s_), "search_evaluations": len(self.search_)}
+
+    # ---- persistence ----------------------------------------------------------------------------------
+    def _save_extra(self, directory):
+        self.best_.save(directory / "best")
+        (directory / "search.json").write_text(json.dumps({"best_params": self.best_params_, "search": self.search_,
+                                                           "search_cpu_s": self.search_cpu_s_}, indent=1))
+
+    def _restore(self, arrays, directory):
+        self.best_ = Estimator.load(directory / "best", self.problem_.grid)
+        meta = json.loads((directory / "search.json").read_text())
+        self.best_params_, self.search_, self.search_cpu_s_ = meta["best_params"], meta["search"], meta["search_cpu_s"]
