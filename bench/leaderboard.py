@@ -359,7 +359,12 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     for p in plots:
         parts += [f"![{p}]({p})", ""]
     dirty = " (dirty)" if env.get("dirty") else ""
-    parts += ["---", f"Commit `{env.get('commit', '?')}`{dirty}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
+    commit = f"Commit `{env.get('commit', '?')}`{dirty}"
+    if "env_commit" in df.columns and df["env_commit"].nunique() > 1:  # rows added to a board by a later run
+        commit = "Cells from commits " + "; ".join(
+            f"`{c}`{' (dirty)' if part['env_dirty'].astype(bool).any() else ''}: {', '.join(_est_order(part))}"
+            for c, part in df.groupby("env_commit", sort=False))
+    parts += ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
               f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
               f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
               f", filterpy {env.get('version_filterpy', '?')}.", "",

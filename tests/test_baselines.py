@@ -211,3 +211,11 @@ def test_rows_are_labelled_and_the_best_deployable_excludes_floors_and_reference
     md = render(df, "t", "dsebench run t")
     assert "EKF (model and events known)" in md and "*SVD floor (η = 0.99): floor, not an estimator*" in md
     assert "Linear (baseline)" in md
+
+
+def test_a_board_with_rows_from_two_commits_names_both():
+    df = _rows()
+    df["env_commit"], df["env_dirty"] = "aaa", False
+    df.loc[df["estimator_name"] == "linear", "env_commit"] = "bbb"
+    footer = render(df, "t", "dsebench run t").split("---")[-1]
+    assert "Cells from commits `aaa`: SHRED, EKF, SVD floor (η = 0.99); `bbb`: Linear" in footer
