@@ -24,7 +24,7 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
     that called this: a ``dsebench run`` is recorded beside the results, so that a leaderboard
     rebuilt later by ``dsebench report`` still names the run that reproduces its numbers."""
     results_dir = Path(results_dir)
-    df = read_results(results_dir)
+    df = _in_suite_order(read_results(results_dir), suite_name)
     cells = df[df["estimator_name"] != "svd_floor"] if "estimator_name" in df.columns else df
     if not (cells["status"] == "ok").any():  # nothing to rank: say why instead of an empty board
         errors = df.loc[df["status"] == "error", "error"]
@@ -52,6 +52,21 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
     text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by)
     atomic_write(md, lambda p: Path(p).write_text(text))
     return md
+
+
+def _in_suite_order(df: pd.DataFrame, suite_name: str) -> pd.DataFrame:
+    """Rows in the order the suite lists its estimators (a board rebuilt from the cells of several
+    runs would otherwise list them in the order their files sort); floors and unknown labels last."""
+    from .suite import load_suite, shipped_suites
+
+    if suite_name not in shipped_suites():
+        return df
+    try:
+        labels = [e.label for e in load_suite(suite_name).estimators]
+    except DsebenchError:
+        return df
+    rank = df["estimator"].map({lab: i for i, lab in enumerate(labels)}).fillna(len(labels))
+    return df.assign(_rank=rank).sort_values("_rank", kind="stable").drop(columns="_rank").reset_index(drop=True)
 
 
 def _variable_names(df: pd.DataFrame):
