@@ -73,10 +73,14 @@ def svd_projection(X_train, X_test, energy: float) -> tuple[np.ndarray, int]:
     ``X_train`` (..., n_vars), ``X_test`` (n, T, n_vars) in physical units; the basis is the one
     SHRED fits (:func:`estimators.svd.fit_basis`: training standardisation, rank by cumulative
     energy), so the projection is exactly what a perfect decoder to its coefficients outputs."""
-    from estimators.svd import fit_basis
+    from estimators.svd import check_energy, fit_basis
 
+    X_test = np.asarray(X_test, dtype=np.float64)
+    check_energy(energy)
+    if energy >= 1.0:  # no truncation: the projection is the identity (exactly, not to rounding)
+        return X_test.copy(), int(X_test.shape[-1])
     basis = fit_basis(np.asarray(X_train, dtype=np.float64), energy)
-    return basis.project(np.asarray(X_test, dtype=np.float64)), basis.rank
+    return basis.project(X_test), basis.rank
 
 
 def svd_floor(X_train, X_test, energy: float, names, kinds) -> dict:

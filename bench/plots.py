@@ -20,7 +20,7 @@ from .metrics import CLASSES  # noqa: E402
 def _save(fig, path: Path, dpi: int) -> Path:
     """Write the figure as a PNG in one piece (a stopped run leaves the old plot, not half a new one)."""
     try:
-        atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format="png"))
+        atomic_write(path, lambda p: fig.savefig(p, dpi=dpi, format="png", bbox_inches="tight"))
     finally:
         plt.close(fig)
     return path
@@ -83,6 +83,8 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
     # one panel per world: a row per events level, a column per mismatch
     fig, axes = plt.subplots(len(levels), len(mismatches), figsize=(5.2 * len(mismatches), 3.8 * len(levels)),
                              squeeze=False, sharey=True)
+    # an exact-zero floor (eta = 1: no truncation) has no place on a log axis; it is in the tables
+    ok = ok[~((ok.get("estimator_name", pd.Series("", index=ok.index)) == FLOOR) & (ok["l2rel"] < 1e-9))]
     values = ok["l2rel"][np.isfinite(ok["l2rel"]) & (ok["l2rel"] > 0)]
     log = len(values) and values.max() / values.min() > 100
     for ax, (e, m) in zip(axes.flat, [(e, m) for e in levels for m in mismatches]):
@@ -96,7 +98,7 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
             kind = row_kind(rows.iloc[0])
             style = {"floor": dict(ls="--", color="0.5", marker=None, lw=1), "baseline": dict(ls=":", marker="s"),
                      }.get(kind, dict(marker="o"))
-            ax.plot(sub.index, sub.values, label=est + (" (floor)" if kind == "floor" else ""), **style)
+            ax.plot(sub.index, sub.values, label=est, **style)
         ax.set_xscale("log")
         if log:
             ax.set_yscale("log")
@@ -105,7 +107,8 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
         ax.grid(alpha=0.3, which="both")
     for row in axes:
         row[0].set_ylabel("mean ℓ2,rel [%]")
-    axes[0][0].legend(fontsize=8)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     return _save(fig, path, dpi=100)
 

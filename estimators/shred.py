@@ -4,7 +4,8 @@ As in the paper (Pomarico, Berizzi, Kutz) and the original SHRED (Williams, Zahn
 
 - the full state, standardised with training-split statistics, is compressed by the SVD of
   the training snapshot matrix (computed through the 177 x 177 Gram matrix), keeping the
-  smallest rank r whose cumulative energy (sum of squared singular values) reaches ``energy``;
+  smallest rank r whose cumulative energy (sum of squared singular values) reaches ``energy``
+  (:mod:`estimators.svd`, shared with the linear baseline and the SVD floor);
 - SHRED: an LSTM (``num_layers`` x ``hidden_size``) reads the last ``lags`` PMU frames; its last
   hidden state goes through a shallow decoder MLP (``decoder_sizes``, ReLU, dropout) to the r
   SVD coefficients; the SVD basis maps them back to the full state;
@@ -14,7 +15,8 @@ Inputs are standardised per channel with training statistics. A lag window never
 scenarios: windows are cut per scenario, and the first ``lags - 1`` frames of a scenario are
 padded with its first frame (the pre-fault steady state), which is causal. A missing
 measurement (NaN, a PMU dropout) is replaced by the channel's last valid value in that stream
-(zero-order hold; the training mean before any valid value), in training and in streaming.
+(zero-order hold; the training mean before any valid value), in training and in streaming
+(:mod:`estimators.lagwindow`, shared with the linear baseline).
 
 Training: Adam(W), shuffled mini-batches of windows (a seeded random ``window_fraction`` of all
 training windows is drawn anew each epoch), early stopping on the validation loss, and the
@@ -22,7 +24,10 @@ weights (a moving average over the optimiser's steps, or early in training the r
 epoch with the lowest validation l2,rel (the benchmark's metric) restored from a copy (not a
 reference to the live tensors), in bfloat16 autocast where
 the device computes it natively (inference is float32). Deterministic on CPU for a given seed
-and thread count. Uses a GPU when one is present (``device="auto"``).
+and thread count. Uses a GPU when one is present (``device="auto"``). A fit can also run in
+stages (``start_training``, ``train_more``, ``finish_training``: the successive-halving search of
+:mod:`estimators.tuned`), which under the constant learning rate gives the same weights bit for
+bit as one fit to the final number of epochs.
 """
 
 from __future__ import annotations

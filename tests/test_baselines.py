@@ -219,3 +219,12 @@ def test_a_board_with_rows_from_two_commits_names_both():
     df.loc[df["estimator_name"] == "linear", "env_commit"] = "bbb"
     footer = render(df, "t", "dsebench run t").split("---")[-1]
     assert "Cells from commits `aaa`: SHRED, EKF, SVD floor (η = 0.99); `bbb`: Linear" in footer
+
+
+def test_a_rebuilt_board_lists_estimators_in_the_suites_order():
+    from bench.report import _in_suite_order
+
+    df = pd.DataFrame({"estimator": ["Mean", "SVD floor (η = 1)", "EKF", "Linear", "SHRED"]})
+    assert _in_suite_order(df, "smoke")["estimator"].tolist() == ["SHRED", "EKF", "Linear", "Mean",
+                                                                  "SVD floor (η = 1)"]
+    assert _in_suite_order(df, "not-a-suite")["estimator"].tolist() == df["estimator"].tolist()
