@@ -133,9 +133,12 @@ def world_states(ds, mismatch: float, seed: int, test_idx) -> np.ndarray:
     return np.asarray(world.X[[pos[int(i)] for i in test_idx]], dtype=np.float64)
 
 
-def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> list[dict]:
+def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str, env: dict | None = None) -> list[dict]:
     """Fit once (or load the saved fit) and score in the world of every cell of ``cells``, which
-    share one fit key. Never raises: errors become each row's status."""
+    share one fit key. Never raises: errors become each row's status. ``env``: the run's
+    environment, taken once when the run starts (a worker that took its own later would record a
+    commit made during the run, not the one whose code it imported)."""
+    env = env if env is not None else environment()
     import warnings
 
     from scipy.linalg import LinAlgWarning
@@ -159,7 +162,7 @@ def run_group(cells, suite_dataset: dict, evaluation: dict, out_dir: str) -> lis
             row["error"] = f"{type(exc).__name__}: {exc}"
             row["traceback"] = traceback.format_exc(limit=6)
         row["cell_seconds"] = time.perf_counter() - t_start
-        row.update({f"env_{k}": v for k, v in environment().items()})
+        row.update({f"env_{k}": v for k, v in env.items()})
         rows.append(row)
     return rows
 
@@ -371,7 +374,8 @@ def run_suite(suite: Suite, out_dir, *, only=None, jobs: int = 1, executor: str 
             atomic_write(cells_dir / f"{keys[cell]}.json", lambda p: Path(p).write_text(json.dumps(_plain(row))))
             bar.update(1)
 
-    args = (suite.dataset, suite.evaluation, str(out))
+    env = environment()  # now, in this process: the commit and state whose code the run imported
+    args = (suite.dataset, suite.evaluation, str(out), env)
     work = list(groups.values())
     try:
         if executor == "dask":
@@ -390,7 +394,7 @@ def run_suite(suite: Suite, out_dir, *, only=None, jobs: int = 1, executor: str 
             raise DsebenchError(f"unknown executor {executor!r} (local, dask)")
     finally:
         bar.close()
-    floor_keys = write_floors(suite, cells, ds, cells_dir)
+    floor_keys = write_floors(suite, cells, ds, cells_dir, env)
     return collect(out, suite, keys=set(keys.values()) | floor_keys)
 
 
@@ -425,7 +429,7 @@ def suite_energies(suite: Suite, case=None) -> list[float]:
     return sorted(found)
 
 
-def write_floors(suite: Suite, cells, ds, cells_dir: Path) -> set[str]:
+def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = None) -> set[str]:
     """The SVD floor of every eta the suite uses, in every world and at every sweep point of the
     cells run (its value depends only on the world's test states; it is repeated so that every
     table holds it). Written beside the cells as ``floor-<key>.json``; returns their keys."""
@@ -459,7 +463,7 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path) -> set[str]:
                    "diverged": 0, "diverged_share": 0.0, "lost_track": 0, "lost_track_share": 0.0,
                    "failed": 0, "failed_share": 0.0, "dataset_hash": ds.manifest["content_hash"],
                    "code_version": version, "status": "ok", "error": "", "status_detail": "floor",
-                   **{f"env_{k}": v for k, v in environment().items()}}
+                   **{f"env_{k}": v for k, v in (env if env is not None else environment()).items()}}
             key = "floor-" + hashlib.sha256(json.dumps([row["estimator"], layout, noise, noise_model, dropout,
                                                         mismatch, events, seed, row["dataset_hash"], version,
                                                         cap]).encode()).hexdigest()[:20]

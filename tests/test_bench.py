@@ -272,3 +272,17 @@ def test_compare_names_the_sweep_point_and_handles_a_zero_baseline():
     assert "α=0, dropout 0.1, mismatch 0.05, seed 1" in table and "+inf %" in table
     assert relative_change(0.0, 0.0) == 0.0 and relative_change(0.0, -1.0) == -float("inf")
     assert relative_change(2.0, 1.0) == -50.0
+
+
+def test_every_row_records_the_environment_the_run_started_with(tmp_path, monkeypatch):
+    """A commit made while a long run goes on must not relabel its later rows: the environment is
+    taken once, when the run starts, and handed to every group and to the floors."""
+    calls = []
+
+    def env():
+        calls.append(1)
+        return {"commit": f"commit{len(calls)}", "dirty": False}
+
+    monkeypatch.setattr(runner, "environment", env)
+    df = runner.run_suite(load_suite(str(_suite(tmp_path))), tmp_path / "out", progress=False)
+    assert set(df["env_commit"]) == {"commit1"} and len(df) > 2
