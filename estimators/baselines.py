@@ -17,7 +17,7 @@ import numbers
 import numpy as np
 
 from .base import TRAINING_DATA, Estimator, InvalidParameter, check_rules, in_range
-from .lagwindow import hold_fill, input_scaler, mean_l2rel, pad_with_first
+from .lagwindow import advance_window, hold_fill, input_scaler, mean_l2rel, pad_with_first
 from .svd import fit_basis
 
 #: the ridge strengths tried on validation when none is given (per standardised feature and sample)
@@ -199,18 +199,7 @@ class Linear(Estimator):
         return {"window": None, "last": self.z_mean_.copy(), "offsets": self._offsets}
 
     def step(self, state, z_t):
-        z = np.asarray(z_t, dtype=np.float64)
-        bad = np.isnan(z)
-        if bad.any():  # zero-order hold of the last valid value, as in training
-            z = np.where(bad, state["last"], z)
-        zs = (z - self.z_mean_) / self.z_std_
-        old = state["window"]
-        if old is None:  # first frame: pad with it, as in training
-            win = np.repeat(zs[None], int(self.lags), axis=0)
-        else:
-            win = np.empty_like(old)
-            win[:-1] = old[1:]
-            win[-1] = zs
+        win, z = advance_window(state["window"], state["last"], z_t, self.z_mean_, self.z_std_, int(self.lags))
         x = win[state["offsets"]].reshape(-1) @ self.coef_ + self.intercept_
         return {"window": win, "last": z, "offsets": state["offsets"]}, x
 

@@ -52,3 +52,20 @@ def pad_with_first(Zs: np.ndarray, lags: int) -> np.ndarray:
     if lags <= 1:
         return Zs
     return np.concatenate([np.repeat(Zs[:, :1], lags - 1, axis=1), Zs], axis=1)
+
+
+def advance_window(window, last, z_t, mean, std, lags, dtype=np.float64):
+    """One streaming step of a lag window, as in training: hold NaN channels at their ``last``
+    valid value, standardise, and shift the frame in (the first frame fills the whole window).
+    Returns (window (lags, C) of ``dtype``, the held frame: the next step's ``last``)."""
+    z = np.asarray(z_t, dtype=np.float64)
+    bad = np.isnan(z)
+    if bad.any():
+        z = np.where(bad, last, z)
+    zs = ((z - mean) / std).astype(dtype)
+    if window is None:
+        return np.repeat(zs[None], lags, axis=0), z
+    win = np.empty_like(window)
+    win[:-1] = window[1:]
+    win[-1] = zs
+    return win, z

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .base import TRAINING_DATA, Estimator, InvalidParameter, check_rules, in_range
-from .lagwindow import hold_fill, input_scaler, mean_l2rel, pad_with_first
+from .lagwindow import advance_window, hold_fill, input_scaler, mean_l2rel, pad_with_first
 from .svd import fit_basis, svd_rank  # noqa: F401  (svd_rank: re-exported, tests import it from here)
 from .window_kernel import WindowKernel
 
@@ -288,18 +288,8 @@ class SHRED(Estimator):
         return state
 
     def step(self, state, z_t):
-        z = np.asarray(z_t, dtype=np.float64)
-        bad = np.isnan(z)
-        if bad.any():  # zero-order hold of the last valid value, as in training
-            z = np.where(bad, state["last"], z)
-        zs = ((z - self.z_mean_) / self.z_std_).astype(np.float32)
-        old = state["window"]
-        if old is None:  # first frame: pad with it, as in training
-            win = np.repeat(zs[None], self._lags, axis=0)
-        else:
-            win = np.empty_like(old)
-            win[:-1] = old[1:]
-            win[-1] = zs
+        win, z = advance_window(state["window"], state["last"], z_t, self.z_mean_, self.z_std_, self._lags,
+                                np.float32)
         coeffs = state["kernel"](win).astype(np.float64)
         return {"window": win, "last": z, "kernel": state["kernel"]}, self._decode(coeffs)
 
