@@ -488,10 +488,11 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Simulate the fault-scenario dataset into DIR (X.npy, t.npy, variables.csv, "
                                     "scenarios.csv, manifest.json). Reuses a complete dataset built with the same "
                                     "arguments and resumes an interrupted build.")
-    p.add_argument("--preset", default="paper", help="paper (680 scenarios, 15 configurations) or small")
+    p.add_argument("--preset", default="paper", help="paper (680 scenarios, 15 configurations, ieee39), small (tests) or npcc (the paper's drawing "
+                        "on the NPCC 140-bus system)")
     p.add_argument("--scenarios", type=int, default=None, help="number of stable scenarios (preset default)")
     p.add_argument("--seed", type=int, default=None, help="seed (default 0)")
-    p.add_argument("--case", default=None, help="case (default ieee39)")
+    p.add_argument("--case", default=None, help="case (default: the preset's, ieee39 or npcc)")
     p.add_argument("--out", default=None, help="directory (default: a cache directory named by the arguments)")
     p.add_argument("-j", "--jobs", type=int, default=None, help="worker processes (default: CPU count)")
     p.add_argument("--mismatch", type=float, action="append", metavar="M",

@@ -80,8 +80,8 @@ from grid_models.dynamics import GridModel, Topology
 
 from .base import GRID_MODEL, Estimator, check_rules, in_range
 from .events import as_event_info
-from .kalman_core import (BatchUKF, CovarianceError, ekf_predict, ekf_update, make_ekf, make_points, nis,
-                          repair_covariance)
+from .kalman_core import (BatchUKF, CovarianceError, cho_nis, ekf_predict, ekf_update, make_ekf, make_points,
+                          nis, repair_covariance)
 from .observability import analyse, perturbed_model
 
 EPS_T = 1e-9
@@ -623,10 +623,15 @@ class EKF(_KalmanBase):
         r2 = self.r_**2
         res = z - h_all
         res[1::3] = _wrap_deg(res[1::3])
-        Hk = H_all[keep]
-        PHT = P @ Hk.T
-        S_all = Hk @ PHT + np.diag(r2[keep])
-        consistency = nis(res[keep], S_all)  # over every usable channel, gated or not: divergence watch
+        # H is zero outside the columns h_cols (the EMF states and the lags): the products run over
+        # those only (on npcc 296 of 474 columns at 140 PMUs), the same numbers as the full products
+        hc = proc.h_cols
+        Hc = H_all[np.ix_(keep, hc)]
+        PHT = P[:, hc] @ Hc.T
+        HPH = Hc @ PHT[hc]
+        S_all = HPH + np.diag(r2[keep])
+        # over every usable channel, gated or not: divergence watch; its factor serves the gain below
+        consistency, S_cho = cho_nis(res[keep], S_all)
         disturbed = self._is_disturbed(st, consistency, keep.size)
         r2k = r2[keep]
         if disturbed:
@@ -641,6 +646,8 @@ class EKF(_KalmanBase):
             # innovation gate: a channel more than GATE standard deviations off its prediction is an
             # outlier for a linearised filter (it would pull the state far outside the linear range)
             inside = res[keep] ** 2 <= GATE**2 * np.diag(S_all)
+        if st["recovering"] or not inside.all():  # another R or fewer channels: another S
+            S_all, S_cho = HPH[np.ix_(inside, inside)] + np.diag(r2k[inside]), None
         keep, r2k = keep[inside], r2k[inside]
         if keep.size == 0:
             return y, P, consistency, disturbed
@@ -653,7 +660,7 @@ class EKF(_KalmanBase):
             r[theta_rows] = _wrap_deg(r[theta_rows])
             return r
 
-        ekf_update(kf, z[keep], H, hx, np.diag(r2k), residual=residual, PHT=PHT[:, inside])
+        ekf_update(kf, z[keep], H, hx, np.diag(r2k), residual=residual, PHT=PHT[:, inside], S=S_all, S_cho=S_cho)
         return kf.x.copy(), kf.P.copy(), consistency, disturbed
 
 

@@ -165,28 +165,46 @@ def ekf_predict(ekf: ExtendedKalmanFilter, x_next: np.ndarray, F: np.ndarray, Q:
 
 
 def ekf_update(ekf: ExtendedKalmanFilter, z, H: np.ndarray, hx: np.ndarray, R: np.ndarray, residual=np.subtract,
-               PHT: np.ndarray | None = None):
+               PHT: np.ndarray | None = None, S: np.ndarray | None = None, S_cho=None):
     """The update of filterpy's ``ExtendedKalmanFilter.update`` with the measurement Jacobian H
     (m, n) and prediction hx (m,) at the prior, restated for the sizes of a full-system EKF
-    (n = 149 states, m = 117 channels with 39 PMUs), where its matrix products are the cost:
+    (n = 149 states, m = 117 channels with 39 PMUs; n = 474, m = 420 on npcc), where its matrix
+    products are the cost:
 
-    - ``PHT`` = P H' (n, m) may be passed in (the caller's innovation gate already formed it);
-    - the gain is a linear solve with S = H P H' + R, not S's explicit inverse;
+    - ``PHT`` = P H' (n, m) and ``S`` = H P H' + R (m, m) may be passed in (the caller's innovation
+      gate already formed them), and ``S_cho`` its Cholesky factor (``scipy.linalg.cho_factor``);
+    - the gain is applied through S's Cholesky factor, never formed, and S is never inverted;
     - the covariance is P - K (P H')', symmetrised: for the optimal gain K = P H' S^-1 this equals
       filterpy's Joseph form (I - K H) P (I - K H)' + K R K' in exact arithmetic, with one n x m x n
       product instead of four (the caller repairs the rounding with :func:`repair_covariance`).
 
-    Sets ``x``, ``P``, ``K``, ``S``, ``y``, ``z``, ``x_post``, ``P_post`` as filterpy does."""
+    Sets ``x``, ``P``, ``S``, ``y``, ``z``, ``x_post``, ``P_post`` as filterpy does (``K`` to None)."""
     PHT = ekf.P @ H.T if PHT is None else PHT
-    ekf.S = H @ PHT + R
-    ekf.K = np.linalg.solve(ekf.S, PHT.T).T  # S is symmetric: (S^-1 (P H')')' = P H' S^-1
+    ekf.S = H @ PHT + R if S is None else S
     ekf.y = residual(z, hx)
-    ekf.x = ekf.x + ekf.K @ ekf.y
-    P = ekf.P - ekf.K @ PHT.T
+    if S_cho is None:
+        S_cho = scipy.linalg.cho_factor(ekf.S, lower=True, check_finite=False)
+    # with S = L L': W = L^-1 (P H')' (m, n), K = W' L^-1, K y = W' (L^-1 y) and K (P H')' = W' W:
+    # one triangular solve and one n x m x n product; the gain K itself is never formed
+    L = S_cho[0] if S_cho[1] else S_cho[0].T
+    W = scipy.linalg.solve_triangular(L, PHT.T, lower=True, check_finite=False)
+    ekf.x = ekf.x + W.T @ scipy.linalg.solve_triangular(L, ekf.y, lower=True, check_finite=False)
+    P = ekf.P - W.T @ W
     ekf.P = 0.5 * (P + P.T)
+    ekf.K = None  # not formed (see above); nothing reads it
     ekf._log_likelihood = ekf._likelihood = ekf._mahalanobis = None
     ekf.z = np.array(z, copy=True)
     ekf.x_post, ekf.P_post = ekf.x.copy(), ekf.P.copy()
+
+
+def cho_nis(y: np.ndarray, S: np.ndarray):
+    """(y' S^-1 y, the Cholesky factor of S), or (inf, None) where S is not positive definite."""
+    try:
+        cho = scipy.linalg.cho_factor(S, lower=True, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return float("inf"), None
+    w = scipy.linalg.solve_triangular(cho[0], y, lower=True, check_finite=False)
+    return float(w @ w), cho
 
 
 def nis(y: np.ndarray, S: np.ndarray) -> float:

@@ -1,7 +1,15 @@
-"""Find and load a case: a built-in name, a directory, or a network file (+ DYR)."""
+"""Find and load a case: a built-in name, a directory, or a network file (+ DYR).
+
+A built-in case is a directory of ``grid_models/cases``. Most hold their files; one whose data
+may not be shipped (``npcc``: GPL-3 files) holds an ``external.json`` saying where to read them:
+a directory named by an environment variable, else an installed package's data directory.
+"""
 
 from __future__ import annotations
 
+import importlib.util
+import json
+import os
 from pathlib import Path
 
 from ..case import GridCase
@@ -16,6 +24,32 @@ BUILTIN_CASES = tuple(sorted(p.name for p in CASES_DIR.iterdir() if p.is_dir() a
 
 def builtin_case_dir(name: str) -> Path:
     return CASES_DIR / name
+
+
+def external_case_dir(name: str) -> Path:
+    """The directory holding the files of a built-in case that is not shipped (``external.json``):
+    ``$<env>`` when set, else ``<package>/<package_dir>`` of the installed package (located with
+    ``importlib.util.find_spec``, which imports nothing)."""
+    meta = json.loads((builtin_case_dir(name) / "external.json").read_text())
+    files = [meta["network"], meta["dyr"]]
+    env = os.environ.get(meta["env"])
+    if env:
+        d, where = Path(env), f"${meta['env']} = {env}"
+    else:
+        try:
+            spec = importlib.util.find_spec(meta["package"])
+        except (ImportError, ValueError):
+            spec = None
+        if spec is None or not spec.submodule_search_locations:
+            raise DsebenchError(f"case {name!r} is not shipped with dsebench ({meta['why']}) Install the package "
+                                f"that has its files ({meta['install']}) or set {meta['env']} to a directory "
+                                f"holding {' and '.join(files)}")
+        d = Path(list(spec.submodule_search_locations)[0]) / meta["package_dir"]
+        where = f"the installed {meta['package']} package"
+    missing = [f for f in files if not (d / f).is_file()]
+    if missing:
+        raise DsebenchError(f"case {name!r}: {', '.join(missing)} not found in {d} ({where})")
+    return d
 
 
 def _network_reader(path: Path):
@@ -34,7 +68,11 @@ def resolve_case(spec: str | Path, dyr: str | Path | None = None) -> tuple[Path,
     if not path.exists():
         raise DsebenchError(f"case {spec_s!r} not found: not a built-in case ({', '.join(BUILTIN_CASES)}) "
                             "nor an existing file or directory")
-    if path.is_dir():
+    if spec_s in BUILTIN_CASES and (path / "external.json").exists():  # a built-in case not shipped
+        meta = json.loads((path / "external.json").read_text())
+        d = external_case_dir(spec_s)
+        net, found_dyr = d / meta["network"], d / meta["dyr"]
+    elif path.is_dir():
         nets = sorted(p for p in path.iterdir() if p.suffix.lower() in (".raw", ".m"))
         if len(nets) != 1:
             raise DsebenchError(f"{path}: a case directory needs exactly one network file (.raw or .m), "
