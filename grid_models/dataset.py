@@ -89,9 +89,10 @@ PRESETS = {
     "paper": DatasetSpec(),
     # tests and CI: the same code path, a few dozen scenarios, a few seconds to build
     "small": DatasetSpec(n_scenarios=40, n_configurations=4, duration=5.0),
-    # the NPCC 140-bus, 48-machine system with the paper set's drawing and size (680 runs of 10 s,
-    # 15 configurations, line faults cleared in 20-200 ms); it builds in about 2 minutes on 2 cores
-    "npcc": DatasetSpec(case="npcc"),
+    # the NPCC 140-bus, 48-machine system with the paper set's drawing (runs of 10 s, 15 configurations,
+    # line faults cleared in 20-200 ms) and half its runs: 340 build in about a minute on 2 cores
+    # (680 in 100 s), and every fit's SVD and every cell's loading scale with the runs (624 variables)
+    "npcc": DatasetSpec(case="npcc", n_scenarios=340),
 }
 
 

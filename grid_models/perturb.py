@@ -1,7 +1,7 @@
 """A deliberately wrong copy of a case: what a model-based estimator really has.
 
 ``perturb_case(case, error, seed)`` multiplies, independently per machine and per load, the
-inertia H, all reactances of the machine (Xd, Xq, X'd, X'q, X''d, Xl by one common factor, so
+inertia H, all reactances of a GENROU machine (Xd, Xq, X'd, X'q, X''d, Xl by one common factor, so
 their ordering stays valid) and the load P and Q by 1 + u with u uniform in [-error, +error],
 seeded. The network and the power-flow set points of the generators are unchanged (they come
 from the operator's own data); where the perturbed loads push a machine's power-flow output
@@ -17,8 +17,9 @@ nominal case that every estimator is given. Each factor is 1 + u, u ~ U[-m, m], 
 - GENROU: H, D, one common factor ``reactances`` for Xd, Xq, X'd, X'q, X''d, Xl (their ordering
   stays valid), and one factor each for T'd0, T''d0, T'q0, T''q0 (where T'' would reach T' it is
   clipped to 0.999 T', so that T'' < T' still holds);
-- IEEET1: KA, TA, KE, TE (KE may be zero or negative in data: it is multiplied anyway, so a
-  zero stays zero and a negative KE stays negative);
+- GENCLS: H, D;
+- IEEET1 and IEEEX1: KA, TA, KE, TE (KE may be zero or negative in data: it is multiplied anyway,
+  so a zero stays zero and a negative KE stays negative);
 - TGOV1: R, T1, T2, T3 (where the nominal has T2 < T3 and the drawn T2 would reach T3, T2 is
   clipped to 0.999 T3);
 - each load: P and Q, and its composition: the nominal loads are constant impedance, so the
@@ -60,6 +61,8 @@ def perturb_case(case: GridCase, error: float, seed: int = 0) -> GridCase:
             k = 1 + rng.uniform(-error, error)
             for name in REACTANCES:
                 p[name] *= k
+        elif rec.model == "GENCLS":  # its reactance is the network file's ZX, which the operator has
+            p["H"] *= 1 + rng.uniform(-error, error)
         dyn.append(dataclasses.replace(rec, params=p))
     loads = [dataclasses.replace(ld, p_mw=ld.p_mw * (1 + rng.uniform(-error, error)),
                                  q_mvar=ld.q_mvar * (1 + rng.uniform(-error, error))) for ld in case.loads]
@@ -84,13 +87,17 @@ def _widen_valve_limits(case: GridCase) -> GridCase:
 
 # ---- mismatch worlds: the true grid differs from the nominal case ---------------------------
 GENROU_FACTORS = ("H", "D", "reactances", "Tdo_p", "Tdo_pp", "Tqo_p", "Tqo_pp")
+GENCLS_FACTORS = ("H", "D")
 IEEET1_FACTORS = ("KA", "TA", "KE", "TE")
 TGOV1_FACTORS = ("R", "T1", "T2", "T3")
 LOAD_FACTORS = ("P", "Q")
 #: where a drawn lower time constant would reach the upper one it is set to this fraction of it
 ORDER_CLIP = 0.999
-_GROUP_FACTORS = (("machine", "GENROU", GENROU_FACTORS), ("exciter", "IEEET1", IEEET1_FACTORS),
+_GROUP_FACTORS = (("machine", "GENROU", GENROU_FACTORS), ("machine", "GENCLS", GENCLS_FACTORS),
+                  ("exciter", "IEEET1", IEEET1_FACTORS), ("exciter", "IEEEX1", IEEET1_FACTORS),
                   ("governor", "TGOV1", TGOV1_FACTORS))
+#: the factors of each model a world perturbs (a model not named here is left as the case has it)
+MODEL_FACTORS = {model: names for _, model, names in _GROUP_FACTORS}
 
 
 def check_mismatch(mismatch) -> float:
@@ -177,7 +184,7 @@ def apply_factors(case: GridCase, factors: dict) -> GridCase:
     owner = {(g.bus, g.id): g.name for g in case.generators}
     dyn = []
     for rec in case.dynamics:
-        names = {"GENROU": GENROU_FACTORS, "IEEET1": IEEET1_FACTORS, "TGOV1": TGOV1_FACTORS}.get(rec.model)
+        names = MODEL_FACTORS.get(rec.model)
         entry = factors.get(owner.get((rec.bus, rec.id)), {})
         if names is None or not entry:
             dyn.append(rec)
@@ -196,8 +203,8 @@ def apply_factors(case: GridCase, factors: dict) -> GridCase:
                 p[name] = nom[name] * entry[name]
             p["Tdo_pp"] = _below(p["Tdo_pp"], p["Tdo_p"], nom["Tdo_pp"] < nom["Tdo_p"])
             p["Tqo_pp"] = _below(p["Tqo_pp"], p["Tqo_p"], nom["Tqo_pp"] < nom["Tqo_p"])
-        elif rec.model == "IEEET1":
-            for name in IEEET1_FACTORS:
+        elif rec.model in ("GENCLS", "IEEET1", "IEEEX1"):
+            for name in names:
                 p[name] = nom[name] * entry[name]
         else:  # TGOV1
             for name in TGOV1_FACTORS:
