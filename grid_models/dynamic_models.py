@@ -61,6 +61,28 @@ GENROU = ModelSpec(
     ),
 )
 
+GENSAL = ModelSpec(
+    "GENSAL",
+    "machine",
+    "Salient-pole synchronous machine, 5th order (delta, omega, psi_fd=E'q, psi_1d, psi_2q=psi''q): "
+    "GENROU's d axis, one q-axis damper, saturation on E'q",
+    (),
+    (
+        Param("Tdo_p", "s", "d-axis transient open-circuit time constant T'd0", "pos"),
+        Param("Tdo_pp", "s", "d-axis subtransient open-circuit time constant T''d0", "pos"),
+        Param("Tqo_pp", "s", "q-axis subtransient open-circuit time constant T''q0", "pos"),
+        Param("H", "MW s/MVA", "inertia constant on the machine base", "pos"),
+        Param("D", "p.u.", "speed damping, p.u. torque per p.u. speed deviation", "nonneg"),
+        Param("Xd", "p.u.", "d-axis synchronous reactance (machine base)", "pos"),
+        Param("Xq", "p.u.", "q-axis synchronous reactance", "pos"),
+        Param("Xd_p", "p.u.", "d-axis transient reactance X'd", "pos"),
+        Param("Xd_pp", "p.u.", "subtransient reactance X''d = X''q", "pos"),
+        Param("Xl", "p.u.", "stator leakage reactance", "nonneg"),
+        Param("S1", "p.u.", "saturation factor S(1.0) (of E'q)", "nonneg"),
+        Param("S12", "p.u.", "saturation factor S(1.2)", "nonneg"),
+    ),
+)
+
 GENCLS = ModelSpec(
     "GENCLS",
     "machine",
@@ -124,6 +146,75 @@ TGOV1 = ModelSpec(
     ),
 )
 
+SEXS = ModelSpec(
+    "SEXS",
+    "exciter",
+    "Simplified excitation system: a lead-lag (1 + sTA)/(1 + sTB) and a limited lag K/(1 + sTE)",
+    (),
+    (
+        Param("TA_TB", "-", "lead-lag ratio TA/TB", "nonneg"),
+        Param("TB", "s", "lead-lag denominator (lag) time constant", "pos"),
+        Param("K", "p.u.", "gain", "pos"),
+        Param("TE", "s", "exciter time constant", "nonneg"),
+        Param("EMIN", "p.u.", "minimum field voltage", "any"),
+        Param("EMAX", "p.u.", "maximum field voltage", "any"),
+    ),
+)
+
+EXST1 = ModelSpec(
+    "EXST1",
+    "exciter",
+    "IEEE Type ST1 static (potential-source, controlled-rectifier) excitation system",
+    (),
+    (
+        Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
+        Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
+        Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
+        Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
+        Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
+        Param("KA", "p.u.", "regulator gain", "pos"),
+        Param("TA", "s", "regulator time constant", "nonneg"),
+        Param("VRMAX", "p.u.", "regulator output upper limit (times Vt)", "any"),
+        Param("VRMIN", "p.u.", "regulator output lower limit (times Vt)", "any"),
+        Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg"),
+        Param("KF", "p.u.", "rate feedback gain", "nonneg"),
+        Param("TF", "s", "rate feedback time constant", "pos"),
+    ),
+)
+
+IEEEG1 = ModelSpec(
+    "IEEEG1",
+    "governor",
+    "IEEE Type 1 steam turbine-governor: speed lead-lag, rate- and position-limited valve servo, "
+    "four turbine stages (the even K's drive a second, low-pressure machine)",
+    (
+        Param("JBUS", "-", "bus of the low-pressure machine of a cross-compound unit (0: none)", "int"),
+        Param("M", "-", "machine id of the low-pressure machine", "int"),
+    ),
+    (
+        Param("K", "p.u.", "governor gain 1/R (machine base)", "nonneg"),
+        Param("T1", "s", "governor lag time constant", "nonneg"),
+        Param("T2", "s", "governor lead time constant", "nonneg"),
+        Param("T3", "s", "valve positioner time constant", "pos"),
+        Param("UO", "p.u./s", "maximum valve opening rate", "any"),
+        Param("UC", "p.u./s", "maximum valve closing rate (< 0)", "any"),
+        Param("PMAX", "p.u.", "maximum valve position (machine base)", "any"),
+        Param("PMIN", "p.u.", "minimum valve position", "any"),
+        Param("T4", "s", "inlet piping / steam bowl time constant (0: none)", "nonneg"),
+        Param("K1", "p.u.", "high-pressure fraction after T4", "any"),
+        Param("K2", "p.u.", "low-pressure fraction after T4", "any"),
+        Param("T5", "s", "second stage (reheater) time constant (0: none)", "nonneg"),
+        Param("K3", "p.u.", "high-pressure fraction after T5", "any"),
+        Param("K4", "p.u.", "low-pressure fraction after T5", "any"),
+        Param("T6", "s", "third stage time constant (0: none)", "nonneg"),
+        Param("K5", "p.u.", "high-pressure fraction after T6", "any"),
+        Param("K6", "p.u.", "low-pressure fraction after T6", "any"),
+        Param("T7", "s", "fourth stage (second reheater) time constant (0: none)", "nonneg"),
+        Param("K7", "p.u.", "high-pressure fraction after T7", "any"),
+        Param("K8", "p.u.", "low-pressure fraction after T7", "any"),
+    ),
+)
+
 IEEEST = ModelSpec(
     "IEEEST",
     "pss",
@@ -143,7 +234,8 @@ IEEEST = ModelSpec(
     ),
 )
 
-MODELS: dict[str, ModelSpec] = {m.name: m for m in (GENROU, GENCLS, IEEET1, IEEEX1, TGOV1, IEEEST)}
+MODELS: dict[str, ModelSpec] = {m.name: m for m in (GENROU, GENSAL, GENCLS, IEEET1, IEEEX1, SEXS, EXST1, TGOV1,
+                                                     IEEEG1, IEEEST)}
 MODEL_GROUP: dict[str, str] = {m.name: m.group for m in MODELS.values()}
 
 
@@ -163,4 +255,12 @@ def check_params(spec: ModelSpec, values: dict) -> str | None:
             return "GENROU needs Xq >= Xq_p > Xd_pp (Xq_pp = Xd_pp)"
         if not (v["Tdo_p"] > v["Tdo_pp"] and v["Tqo_p"] > v["Tqo_pp"]):
             return "GENROU needs Tdo_p > Tdo_pp and Tqo_p > Tqo_pp"
+    if spec is GENSAL:
+        v = values
+        if not (v["Xd"] >= v["Xd_p"] > v["Xd_pp"] > v["Xl"]):
+            return "GENSAL needs Xd >= Xd_p > Xd_pp > Xl"
+        if not v["Xq"] > v["Xd_pp"]:
+            return "GENSAL needs Xq > Xd_pp (Xq_pp = Xd_pp)"
+        if not v["Tdo_p"] > v["Tdo_pp"]:
+            return "GENSAL needs Tdo_p > Tdo_pp"
     return None

@@ -68,8 +68,12 @@ from .network import make_ybus
 from .powerflow import run_powerflow
 
 GEN_STATES = ("delta", "omega", "psifd", "psi1d", "psi1q", "psi2q")
-#: the machine models the simulator integrates (GENROU with its fluxes; GENCLS: delta and omega only)
-MACHINE_MODELS = ("GENROU", "GENCLS")
+#: the machine models the simulator integrates (GENROU with its four fluxes, GENSAL with three: no psi1q;
+#: GENCLS: delta and omega only)
+MACHINE_MODELS = ("GENROU", "GENSAL", "GENCLS")
+#: the flux states and the machine models that have each
+FLUX_OWNERS = {"psifd": ("GENROU", "GENSAL"), "psi1d": ("GENROU", "GENSAL"), "psi1q": ("GENROU",),
+               "psi2q": ("GENROU", "GENSAL")}
 
 
 # ---- topology -------------------------------------------------------------------------------
@@ -226,9 +230,6 @@ class GridModel:
             if rec is None or rec.model not in MACHINE_MODELS:
                 raise CaseDataError(f"generator {g.name} at bus {g.bus} has no machine record ({', '.join(MACHINE_MODELS)}): "
                                     "the simulator needs one for every in-service generator")
-            if rec.model == "GENROU" and (rec.params["S1"] > 0 or rec.params["S12"] > 0):
-                raise CaseDataError(f"{rec.source}: GENROU saturation (S1, S12 > 0) is not supported by the "
-                                    "simulator yet")
             if rec.model == "GENCLS" and not g.zsource_x_pu > 0:
                 raise CaseDataError(f"{rec.source}: GENCLS of {g.name} needs the generator's source reactance "
                                     f"ZX > 0 in the network file (its X'd), got {g.zsource_x_pu}")
@@ -249,25 +250,42 @@ class GridModel:
                                     "from the DYR but not simulated yet; remove the record to simulate without it")
         self.machine_models = models
         self.mbase_ratio = np.array([g.mbase_mva / case.base_mva for g in self.gens])  # S_mach / S_base
-        # GENROU machines carry the flux states; GENCLS (classical) machines only delta and omega
+        # machines with a field winding (GENROU, GENSAL) carry the flux states; GENCLS (classical)
+        # machines only delta and omega. The machine parameters below are over the field machines.
         self.rou = np.array([k for k, m in enumerate(models) if m == "GENROU"], dtype=int)
+        self.sal = np.array([k for k, m in enumerate(models) if m == "GENSAL"], dtype=int)
         self.cls = np.array([k for k, m in enumerate(models) if m == "GENCLS"], dtype=int)
-        self._rou_all = len(self.rou) == self.n_gen
-        self._r = slice(None) if self._rou_all else self.rou  # a view, not a copy, when every machine is GENROU
+        self.fld = np.array([k for k, m in enumerate(models) if m != "GENCLS"], dtype=int)
+        self._fld_all = len(self.fld) == self.n_gen
+        self._f = slice(None) if self._fld_all else self.fld  # a view, not a copy, when no machine is classical
+        is_sal = np.array([models[k] == "GENSAL" for k in self.fld], dtype=bool)
+        self._fs = np.flatnonzero(is_sal)  # GENSAL positions among the field machines
+        self._fr = np.flatnonzero(~is_sal)  # GENROU positions: the owners of psi1q
         p = mach
         self.H, self.D = _col(p, "H"), _col(p, "D")
-        pr = [p[k] for k in self.rou]
-        self.Xd, self.Xq, self.Xdp, self.Xqp = _col(pr, "Xd"), _col(pr, "Xq"), _col(pr, "Xd_p"), _col(pr, "Xq_p")
+        pr = [p[k] for k in self.fld]
+        self.Xd, self.Xq, self.Xdp = _col(pr, "Xd"), _col(pr, "Xq"), _col(pr, "Xd_p")
+        # GENSAL has no transient q winding: X'q = Xq and T'q0 unused (1.0), so that E'd = 0 stays 0
+        self.Xqp = np.array([q.get("Xq_p", q["Xq"]) for q in pr], dtype=float)
         self.Xl = _col(pr, "Xl")
-        self.Td0p, self.Td0pp, self.Tq0p, self.Tq0pp = (_col(pr, k) for k in ("Tdo_p", "Tdo_pp", "Tqo_p", "Tqo_pp"))
-        # the reactance behind which each machine's EMF sits: X''d (GENROU), X'd = ZSORCE's X (GENCLS)
-        self.Xpp = np.array([p[k]["Xd_pp"] if m == "GENROU" else self.gens[k].zsource_x_pu
+        self.Td0p, self.Td0pp, self.Tq0pp = (_col(pr, k) for k in ("Tdo_p", "Tdo_pp", "Tqo_pp"))
+        self.Tq0p = np.array([q.get("Tqo_p", 1.0) for q in pr], dtype=float)
+        # the reactance behind which each machine's EMF sits: X''d (GENROU, GENSAL), X'd = ZSORCE's X (GENCLS)
+        self.Xpp = np.array([p[k]["Xd_pp"] if m != "GENCLS" else self.gens[k].zsource_x_pu
                              for k, m in enumerate(models)], dtype=float)
-        xpp_r = self.Xpp[self._r]
+        xpp_r = self.Xpp[self._f]
         self.gd1 = (xpp_r - self.Xl) / (self.Xdp - self.Xl)
         self.gq1 = (xpp_r - self.Xl) / (self.Xqp - self.Xl)
         self.gd2 = (self.Xdp - xpp_r) / (self.Xdp - self.Xl) ** 2
         self.gq2 = (self.Xqp - xpp_r) / (self.Xqp - self.Xl) ** 2
+        # GENSAL's psi''q is its one q-axis state (psi2q): gamma_q1 = 0, and its damper sees Xq - X''q
+        self.gq1[self._fs] = 0.0
+        self.gq2[self._fs] = 0.0
+        self.xq2 = self.Xqp - self.Xl  # what a q-damper's flux loses to Iq: X'q - Xl (GENROU)
+        self.xq2[self._fs] = (self.Xq - xpp_r)[self._fs]  # Xq - X''q (GENSAL)
+        self._machine_saturation([case.dynamic(g, "machine") for g in self.gens])
+        # the old GENROU-only path (no GENSAL, no saturation) is kept as it was, bit for bit
+        self._plain = not self._fs.size and not self._msat.size
         self.xpp_sys = self.Xpp / self.mbase_ratio  # X''d on the system base
         self._inv_jxpp = 1.0 / (1j * self.Xpp)
 
@@ -306,9 +324,10 @@ class GridModel:
                 kinds.append(name)
                 owners.append(o)
 
-        rou_names = [self.gen_names[k] for k in self.rou]
         for s in GEN_STATES:
-            block(s, self.gen_names if s in ("delta", "omega") else rou_names, "rad" if s == "delta" else "p.u.")
+            owners_ = (self.gen_names if s in ("delta", "omega") else
+                       [n for n, mdl in zip(self.gen_names, models) if mdl in FLUX_OWNERS[s]])
+            block(s, owners_, "rad" if s == "delta" else "p.u.")
         exc_names = [self.gen_names[k] for k in self.exc_gen]
         gov_names = [self.gen_names[k] for k in self.gov_gen]
         for s in ("vr", "efd", "xf"):
@@ -418,9 +437,12 @@ class GridModel:
         vt = v0[self.gen_bus]
         i_sys = np.conj((pg + 1j * qg) / vt)
         i_m = i_sys / self.mbase_ratio  # machine base
-        # the rotor's q axis: along E_Q = V + jXq I (GENROU); a classical machine's angle is its E' = V + jX'd I
+        # the rotor's q axis: along E_Q = V + jXq I (GENROU, GENSAL); a classical machine's angle is its
+        # E' = V + jX'd I
         x_axis = self.Xpp.copy()
-        x_axis[self._r] = self.Xq
+        x_axis[self._f] = self.Xq
+        if self._msat.size:  # a saturated GENROU's q axis: along V + jXq,sat I (see _saturated_xq)
+            x_axis[self.fld[self._msat]] = self._saturated_xq(np.abs(vt + 1j * self.Xpp * i_m)[self.fld])[self._msat]
         e_q = vt + 1j * x_axis * i_m
         delta = np.angle(e_q)
         rot = np.exp(1j * (delta - np.pi / 2))
@@ -429,17 +451,21 @@ class GridModel:
         vd, vq = vdq.real, vdq.imag
         psi_dpp = vq + self.Xpp * id_
         psi_qpp = self.Xpp * iq - vd
-        r = self._r
+        r = self._f
         eqp = psi_dpp[r] + (self.Xdp - self.Xpp[r]) * id_[r]
         edp = (self.Xq - self.Xqp) * iq[r]
+        sat_d = sat_q = 0.0
+        if self._msat.size:  # the saturation terms at rest: E'd and Efd carry them (XadIfd = Efd)
+            sat_d, sat_q = self._saturation(psi_dpp[r], psi_qpp[r], eqp)
+            edp = edp + sat_q
         psikd = eqp - (self.Xdp - self.Xl) * id_[r]
-        psikq = -edp - (self.Xqp - self.Xl) * iq[r]
+        psikq = -edp - self.xq2 * iq[r]
         efd = np.zeros(self.n_gen)  # a classical machine has no field: 0
-        efd[r] = eqp + (self.Xd - self.Xdp) * id_[r]
+        efd[r] = eqp + (self.Xd - self.Xdp) * id_[r] + sat_d
         te = psi_dpp * iq - psi_qpp * id_
         e_cls = psi_dpp[self.cls]  # |E'| of each classical machine: on its q axis, held constant
         x0 = np.zeros(self.n_states)
-        for name, val in zip(GEN_STATES, (delta, np.ones(self.n_gen), eqp, psikd, edp, psikq)):
+        for name, val in zip(GEN_STATES, (delta, np.ones(self.n_gen), eqp, psikd, edp[self._fr], psikq)):
             x0[self.idx[name]] = val
 
         efd_e = efd[self.exc_gen]
@@ -462,6 +488,45 @@ class GridModel:
         op = OperatingPoint(outages, v0, x0, vref, pm_g.copy(), efd, te, y_load, load_i, load_p, vabs, e_cls)
         self._op_cache[outages] = op
         return op
+
+    def _machine_saturation(self, recs):
+        """A, B of each field machine's quadratic saturation Se(x) = B (x - A)^2 / x from S(1.0), S(1.2).
+
+        The input x is |psi''| (GENROU) or E'q (GENSAL), as in PSS/E; S1 = S12 = 0: none."""
+        n = len(self.fld)
+        self.msat_a, self.msat_b = np.zeros(n), np.zeros(n)
+        for j, k in enumerate(self.fld):
+            rec = recs[k]
+            s1, s12 = rec.params["S1"], rec.params["S12"]
+            if s1 == 0.0 and s12 == 0.0:
+                continue
+            if not 1.2 * s12 > s1:  # else no quadratic through both points rises from A < 1
+                raise CaseDataError(f"{rec.source}: {rec.model} saturation of {self.gen_names[k]} needs "
+                                    f"1.2 S(1.2) > S(1.0), got S(1.0) = {s1}, S(1.2) = {s12}")
+            self.msat_a[j], self.msat_b[j] = _quadratic_fit(1.0, s1, 1.2, s12)
+        self._msat = np.flatnonzero(self.msat_b > 0)  # positions among the field machines
+        is_sal = np.zeros(n, dtype=bool)
+        is_sal[self._fs] = True
+        self._sat_on_eqp = is_sal
+        # PSS/E scales GENROU's q-axis saturation by (Xq - Xl)/(Xd - Xl); GENSAL's q axis does not saturate
+        self.sat_kq = np.where(is_sal, 0.0, (self.Xq - self.Xl) / (self.Xd - self.Xl))
+
+    def _saturation(self, psi_d, psi_q, eqp):
+        """The saturation terms (over the field machines) added to XadIfd (d axis) and to E'd's equation:
+        GENROU Se(|psi''|) psi''d and Se(|psi''|) psi''q (Xq - Xl)/(Xd - Xl); GENSAL Se(E'q) E'q and 0."""
+        x = np.where(self._sat_on_eqp, eqp, np.sqrt(psi_d**2 + psi_q**2))
+        se = self.msat_b * np.maximum(x - self.msat_a, 0.0) ** 2 / np.maximum(x, 1e-6)
+        return se * np.where(self._sat_on_eqp, eqp, psi_d), se * self.sat_kq * psi_q
+
+    def _saturated_xq(self, psi_abs):
+        """q-axis reactance of each field machine at rest with saturation: X''q + (Xq - X''q)/(1 + Se kq).
+
+        At rest E''d (1 + Se kq) = (Xq - X''q) Iq, i.e. Vd = Xq,sat Iq: the rotor's q axis lies along
+        V + jXq,sat I. |psi''| = |V + jX''I| does not depend on the rotor angle, so Se is known at once
+        and the equilibrium needs no iteration."""
+        xpp = self.Xpp[self._f]
+        se = self.msat_b * np.maximum(psi_abs - self.msat_a, 0.0) ** 2 / np.maximum(psi_abs, 1e-6)
+        return xpp + (self.Xq - xpp) / (1.0 + se * self.sat_kq)
 
     def _sat(self, efd):
         """IEEET1 exciter saturation SE(Efd) = B (Efd - A)^2 / Efd above A (PSS/E's quadratic form)."""
@@ -498,16 +563,26 @@ class GridModel:
         i = self.sl
         delta = x[:, i["delta"]]
         psi_dpp = self.gd1 * x[:, i["psifd"]] + (1 - self.gd1) * x[:, i["psi1d"]]
-        psi_qpp = -self.gq1 * x[:, i["psi1q"]] + (1 - self.gq1) * x[:, i["psi2q"]]
-        if not self._rou_all:
+        psi_qpp = -self.gq1 * self._edp(x) + (1 - self.gq1) * x[:, i["psi2q"]]
+        if not self._fld_all:
             if ctx is None:
                 raise DsebenchError("the EMF of a classical machine (GENCLS) needs the operating context")
             full_d, full_q = np.empty((x.shape[0], self.n_gen)), np.zeros((x.shape[0], self.n_gen))
-            full_d[:, self.rou], full_q[:, self.rou] = psi_dpp, psi_qpp
+            full_d[:, self.fld], full_q[:, self.fld] = psi_dpp, psi_qpp
             full_d[:, self.cls] = ctx.e_cls
             psi_dpp, psi_qpp = full_d, full_q
         rot = np.exp(1j * (delta - np.pi / 2))
         return (-psi_qpp + 1j * psi_dpp) * rot, psi_dpp, psi_qpp, rot
+
+    def _edp(self, x):
+        """E'd = -psi1q over the field machines (B, n_fld): the psi1q block itself (a view) without GENSAL,
+        else 0 at the GENSAL machines, which have no transient q winding."""
+        ed = x[:, self.sl["psi1q"]]
+        if not self._fs.size:
+            return ed
+        full = np.zeros((x.shape[0], len(self.fld)))
+        full[:, self._fr] = ed
+        return full
 
     def _zip_current(self, v, ctx):
         """Extra bus current injections (B, n_bus) of the constant-current and constant-power load parts."""
@@ -559,7 +634,7 @@ class GridModel:
         te = psi_dpp * iq - psi_qpp * id_
 
         omega = x[:, i["omega"]]
-        eqp, psikd, edp, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi1q"]], x[:, i["psi2q"]]
+        eqp, psikd, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi2q"]]
         dx = np.empty_like(x)
 
         if self.n_exc:
@@ -597,17 +672,48 @@ class GridModel:
         else:
             pm = ctx.pm0
 
-        r = self._r  # the GENROU machines' currents and field voltages (all of them: a view)
+        r = self._f  # the field machines' currents and field voltages (all of them: a view)
         id_r, iq_r, efd_r = id_[:, r], iq[:, r], efd[..., r]
-        dx[:, i["psifd"]] = (efd_r - eqp - (self.Xd - self.Xdp) * (id_r - self.gd2 * (psikd + (self.Xdp - self.Xl) * id_r - eqp))) / self.Td0p
-        dx[:, i["psi1d"]] = (-psikd + eqp - (self.Xdp - self.Xl) * id_r) / self.Td0pp
-        dx[:, i["psi1q"]] = (-edp + (self.Xq - self.Xqp) * (iq_r - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_r + edp))) / self.Tq0p
-        dx[:, i["psi2q"]] = (-psikq - edp - (self.Xqp - self.Xl) * iq_r) / self.Tq0pp
+        if self._plain:  # GENROU without saturation only: the original expressions, bit for bit
+            edp = x[:, i["psi1q"]]
+            dx[:, i["psifd"]] = (efd_r - eqp - (self.Xd - self.Xdp) * (id_r - self.gd2 * (psikd + (self.Xdp - self.Xl) * id_r - eqp))) / self.Td0p
+            dx[:, i["psi1d"]] = (-psikd + eqp - (self.Xdp - self.Xl) * id_r) / self.Td0pp
+            dx[:, i["psi1q"]] = (-edp + (self.Xq - self.Xqp) * (iq_r - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_r + edp))) / self.Tq0p
+            dx[:, i["psi2q"]] = (-psikq - edp - (self.Xqp - self.Xl) * iq_r) / self.Tq0pp
+        else:
+            self._field_derivative(x, dx, id_r, iq_r, efd_r, psi_dpp[:, r], psi_qpp[:, r])
         dx[:, i["delta"]] = self.omega_b * (omega - 1.0)
         dx[:, i["omega"]] = (pm / omega - te - self.D * (omega - 1.0)) / (2.0 * self.H)
         if return_aux:
             return dx, (vt, emf)
         return dx
+
+    def field_current(self, x, id_f, psi_d, psi_q):
+        """XadIfd (B, n_fld), the field current in the d axis's reactance base, and the q-axis saturation
+        term: what the field voltage must supply at rest (T'd0 dE'q/dt = Efd - XadIfd)."""
+        i = self.sl
+        eqp, psikd = x[:, i["psifd"]], x[:, i["psi1d"]]
+        xad = eqp + (self.Xd - self.Xdp) * (id_f - self.gd2 * (psikd + (self.Xdp - self.Xl) * id_f - eqp))
+        if not self._msat.size:
+            return xad, 0.0
+        sat_d, sat_q = self._saturation(psi_d, psi_q, eqp)
+        return xad + sat_d, sat_q
+
+    def _field_derivative(self, x, dx, id_f, iq_f, efd_f, psi_d, psi_q):
+        """The flux derivatives of GENROU with saturation and of GENSAL (PSS/E's saturation terms, the
+        GENSAL q axis with its one damper, psi''q), in place into dx."""
+        i = self.sl
+        eqp, psikd, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi2q"]]
+        xad, sat_q = self.field_current(x, id_f, psi_d, psi_q)
+        dx[:, i["psifd"]] = (efd_f - xad) / self.Td0p
+        dx[:, i["psi1d"]] = (-psikd + eqp - (self.Xdp - self.Xl) * id_f) / self.Td0pp
+        ed = self._edp(x)
+        if self._fr.size:
+            d_ed = (-ed + (self.Xq - self.Xqp) * (iq_f - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_f + ed))
+                    + sat_q) / self.Tq0p
+            dx[:, i["psi1q"]] = d_ed[:, self._fr]
+        # GENROU: T''q0 dpsi2q/dt = -psi2q - E'd - (X'q - Xl) Iq; GENSAL: -psi''q - (Xq - X''q) Iq (E'd = 0)
+        dx[:, i["psi2q"]] = (-psikq - ed - self.xq2 * iq_f) / self.Tq0pp
 
     def state_index(self, kind: str, gen: int) -> int | None:
         """The state index of ``kind`` (a GEN_STATES block) of generator position ``gen``, or None
@@ -634,10 +740,10 @@ class GridModel:
         i = self.idx
         e, _, _, rot = self.emf(x, ctx) if emf is None else emf
         d_psi_dpp = self.gd1 * dx[:, i["psifd"]] + (1 - self.gd1) * dx[:, i["psi1d"]]
-        d_psi_qpp = -self.gq1 * dx[:, i["psi1q"]] + (1 - self.gq1) * dx[:, i["psi2q"]]
-        if not self._rou_all:  # a classical machine's |E'| does not change
+        d_psi_qpp = -self.gq1 * self._edp(dx) + (1 - self.gq1) * dx[:, i["psi2q"]]
+        if not self._fld_all:  # a classical machine's |E'| does not change
             full_d, full_q = np.zeros((x.shape[0], self.n_gen)), np.zeros((x.shape[0], self.n_gen))
-            full_d[:, self.rou], full_q[:, self.rou] = d_psi_dpp, d_psi_qpp
+            full_d[:, self.fld], full_q[:, self.fld] = d_psi_dpp, d_psi_qpp
             d_psi_dpp, d_psi_qpp = full_d, full_q
         de = rot * (-d_psi_qpp + 1j * d_psi_dpp) + 1j * dx[:, i["delta"]] * e
         if ctx.m_bus.shape[0] == 1:
@@ -705,6 +811,13 @@ def _kron_last(y):
     return np.linalg.inv(yr)
 
 
+def _quadratic_fit(e1, s1, e2, s2):
+    """(A, B) of PSS/E's quadratic saturation S(E) = B (E - A)^2 / E through (E1, S1) and (E2, S2)."""
+    r = np.sqrt(s1 * e1 / (s2 * e2))
+    a = (e1 - r * e2) / (1 - r)
+    return a, s2 * e2 / (e2 - a) ** 2
+
+
 def _exciter_saturation(params):
     """(A, B) of SE(E) = B (E - A)^2 / E from the two points (E1, SE1), (E2, SE2) of each exciter."""
     a = np.zeros(len(params))
@@ -713,7 +826,5 @@ def _exciter_saturation(params):
         e1, s1, e2, s2 = p["E1"], p["SE1"], p["E2"], p["SE2"]
         if s1 <= 0 or s2 <= 0 or e1 <= 0 or e2 <= 0 or e1 == e2:
             continue
-        r = np.sqrt(s1 * e1 / (s2 * e2))
-        a[k] = (e1 - r * e2) / (1 - r)
-        b[k] = s2 * e2 / (e2 - a[k]) ** 2
+        a[k], b[k] = _quadratic_fit(e1, s1, e2, s2)
     return a, b
