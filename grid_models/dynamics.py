@@ -1,4 +1,5 @@
-"""The dynamic model of a case: GENROU machines, IEEET1 exciters, TGOV1 governors,
+"""The dynamic model of a case: GENROU, GENSAL and GENCLS machines, IEEET1/IEEEX1 exciters (and SEXS,
+EXST1 in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
 constant-impedance (or ZIP) loads and an algebraic network, as batched numpy functions.
 
 This is the public model interface the simulator and the Kalman filters share.
@@ -22,7 +23,12 @@ block          meaning                                                 per
 ``vm``         voltage transducer output (only where TR > 0)           exciter
 ``p1``         governor valve position                                 governor
 ``x2``         reheater lag state                                      governor
+``sexs_*``,    SEXS, EXST1 and IEEEG1 states, one block set per model
+``st1_*``,     (:mod:`grid_models.controllers`), after the blocks
+``g1_*``       above
 =============  =====================================================  ========
+
+GENSAL machines have psifd, psi1d and psi2q (= psi''q) but no psi1q; GENCLS machines none of the four.
 
 Machine equations (Sauer & Pai, "Power System Dynamics and Stability", 1998,
 sec. 3.6 and 6.x: the sub-transient model with X''q = X''d, which is PSS/E's
@@ -54,6 +60,11 @@ IEEET1: TA dVR/dt = KA (Vref - Vm - VF) - VR (non-windup limits VRMIN..VRMAX),
 TE dEfd/dt = VR - (KE + SE(Efd)) Efd, VF = sKF/(1 + sTF) Efd, TR dVm/dt = Vt - Vm.
 TGOV1: T1 dP1/dt = P0 - (omega - 1)/R - P1 (non-windup VMIN..VMAX), T3 dx2/dt = P1 - x2,
 Pm = x2 + (T2/T3)(P1 - x2) - Dt (omega - 1).
+
+Saturation (PSS/E): GENROU adds Se(|psi''|) psi''d to XadIfd and Se(|psi''|) psi''q (Xq - Xl)/(Xd - Xl)
+to E'd's equation; GENSAL adds Se(E'q) E'q to XadIfd; Se(x) = B (x - A)^2 / x from S(1.0), S(1.2).
+GENSAL's q axis: T''q0 dpsi''q/dt = -psi''q - (Xq - X''q) Iq. The equations and sources of every model
+are in docs/simulator.md.
 """
 
 from __future__ import annotations
@@ -63,6 +74,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .case import GridCase
+from .controllers import CONTROLLERS, _hold_at_limits
 from .errors import CaseDataError, DsebenchError
 from .network import make_ybus
 from .powerflow import run_powerflow
@@ -175,8 +187,9 @@ class GridModel:
     Parameters
     ----------
     case : GridCase
-        Every in-service generator needs a GENROU record; IEEET1 and TGOV1 are optional
-        (without them field voltage / mechanical power stay constant).
+        Every in-service generator needs a machine record (GENROU, GENSAL or GENCLS); an exciter
+        (IEEET1, IEEEX1, SEXS, EXST1) and a governor (TGOV1, IEEEG1) are optional (without them field
+        voltage / mechanical power stay constant). Any other model is refused, naming its DYR line.
     load_model : ``"impedance"``, a (z, i, p) tuple of fractions summing to 1 (ZIP), or an
         (n_bus, 3) array of such fractions, one row per bus in the order of ``case.buses``
         Loads are constant impedance unless a ZIP split is given; the constant-power part
@@ -225,6 +238,7 @@ class GridModel:
         self._branch_by_name = dict(zip(self.branch_names, case.branches))
 
         mach, exc, gov, models = [], [], [], []
+        ctrl: dict[str, list] = {name: [] for name in CONTROLLERS}  # the other exciter/governor models' devices
         for k, g in enumerate(self.gens):
             rec = case.dynamic(g, "machine")
             if rec is None or rec.model not in MACHINE_MODELS:
@@ -240,10 +254,22 @@ class GridModel:
                 if rec.model == "GENCLS":
                     raise CaseDataError(f"{e.source}: {e.model} of {g.name}: a classical machine (GENCLS) has no "
                                         "field winding to excite")
-                exc.append((k, e.params))
+                if e.model in ("IEEET1", "IEEEX1"):
+                    exc.append((k, e.params))
+                elif e.model in CONTROLLERS:
+                    ctrl[e.model].append((k, e))
+                else:
+                    raise CaseDataError(f"{e.source}: exciter {e.model} of {g.name} is read from the DYR but not "
+                                        "simulated yet")
             t = case.dynamic(g, "governor")
             if t is not None:
-                gov.append((k, t.params))
+                if t.model == "TGOV1":
+                    gov.append((k, t.params))
+                elif t.model in CONTROLLERS:
+                    ctrl[t.model].append((k, t))
+                else:
+                    raise CaseDataError(f"{t.source}: governor {t.model} of {g.name} is read from the DYR but not "
+                                        "simulated yet")
             pss = case.dynamic(g, "pss")
             if pss is not None:  # refuse rather than silently simulate without it
                 raise CaseDataError(f"{pss.source}: {pss.model} (power system stabiliser) of {g.name} is read "
@@ -307,6 +333,18 @@ class GridModel:
         self.n_gov = len(gp)
         self.R, self.T1, self.VMAX, self.VMIN = _col(gp, "R"), _col(gp, "T1"), _col(gp, "VMAX"), _col(gp, "VMIN")
         self.T2, self.T3, self.Dt = _col(gp, "T2"), _col(gp, "T3"), _col(gp, "Dt")
+        # SEXS, EXST1, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
+        self.controllers = [CONTROLLERS[name]([k for k, _ in devs], [r for _, r in devs],
+                                              [self.gen_names[k] for k, _ in devs])
+                            for name, devs in ctrl.items() if devs]
+        self._exc_ctrl = [c for c in self.controllers if c.group == "exciter"]
+        self._gov_ctrl = [c for c in self.controllers if c.group == "governor"]
+        n_ref = {"exciter": self.n_exc, "governor": self.n_gov}
+        for c in self.controllers:
+            c.ref = slice(n_ref[c.group], n_ref[c.group] + c.n)
+            n_ref[c.group] += c.n
+        self._fld_pos = np.full(self.n_gen, -1)
+        self._fld_pos[self.fld] = np.arange(len(self.fld))  # a generator's position among the field machines
 
         # state layout
         names, units, kinds, owners = [], [], [], []
@@ -336,9 +374,14 @@ class GridModel:
         block("ll", [exc_names[k] for k in self.ll_exc], "p.u.")
         block("p1", gov_names, "p.u.")
         block("x2", gov_names, "p.u.")
+        for c in self.controllers:
+            for name, have in c.blocks():
+                block(name, [c.names[j] for j in have], "p.u.")
         self.n_states = pos
         # the blocks are contiguous: slices give views instead of fancy-index copies (the hot path)
         self.sl = {k: slice(int(v[0]), int(v[-1]) + 1) if len(v) else slice(0, 0) for k, v in self.idx.items()}
+        for c in self.controllers:
+            c.sl = self.sl
         self._exc_all = np.array_equal(self.exc_gen, np.arange(self.n_gen))
         self._gov_all = np.array_equal(self.gov_gen, np.arange(self.n_gen))
         self._has_sat = bool(np.any(self.sat_b > 0))
@@ -485,7 +528,15 @@ class GridModel:
                                 f"lies outside the governor's [VMIN, VMAX] = [{self.VMIN[k]}, {self.VMAX[k]}]")
         x0[self.idx["p1"]] = pm_g
         x0[self.idx["x2"]] = pm_g
-        op = OperatingPoint(outages, v0, x0, vref, pm_g.copy(), efd, te, y_load, load_i, load_p, vabs, e_cls)
+        vrefs, p0s = [vref], [pm_g.copy()]
+        for c in self.controllers:  # at rest XadIfd = Efd
+            o = c.owners
+            if c.group == "exciter":
+                vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o]))
+            else:
+                p0s.append(c.init(x0, self.idx, te[o]))
+        vref, p0 = (np.concatenate(v) if len(v) > 1 else v[0] for v in (vrefs, p0s))
+        op = OperatingPoint(outages, v0, x0, vref, p0, efd, te, y_load, load_i, load_p, vabs, e_cls)
         self._op_cache[outages] = op
         return op
 
@@ -647,7 +698,8 @@ class GridModel:
                 dx[:, i["vm"]] = (vabs[:, self.tr_exc] - x[:, i["vm"]]) / self.TR[self.tr_exc]
             kf_tf = self.KF / self.TF
             vf = kf_tf * efd_e - xf
-            err = ctx.vref - vm - vf
+            vref = ctx.vref[..., :self.n_exc] if self._exc_ctrl else ctx.vref  # IEEET1's references come first
+            err = vref - vm - vf
             if self.ll_exc.size:  # TB dx/dt = u - x, y = x + (TC/TB)(u - x)
                 ll = x[:, i["ll"]]
                 u = err[:, self.ll_exc]
@@ -661,16 +713,31 @@ class GridModel:
             efd = _per_machine(efd_e, ctx.efd0, self.exc_gen, self._exc_all)
         else:
             efd = ctx.efd0
+        if self._exc_ctrl:
+            efd = np.broadcast_to(efd, (x.shape[0], self.n_gen)).copy()
+            vabs_all = np.abs(vt)
+            xad = None
+            for c in self._exc_ctrl:
+                if c.needs_ifd and xad is None:
+                    f = self._f
+                    xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
+                efd[:, c.owners] = c.derivative(x, dx, ctx.vref[..., c.ref], vabs_all[:, c.owners],
+                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None)
         if self.n_gov:
             p1, x2 = x[:, i["p1"]], x[:, i["x2"]]
             dw = (omega if self._gov_all else omega[:, self.gov_gen]) - 1.0
-            dp1 = (ctx.p0 - dw / self.R - p1) / self.T1
+            p0 = ctx.p0[..., :self.n_gov] if self._gov_ctrl else ctx.p0  # TGOV1's references come first
+            dp1 = (p0 - dw / self.R - p1) / self.T1
             dx[:, i["p1"]] = _hold_at_limits(dp1, p1, self.VMIN, self.VMAX)
             dx[:, i["x2"]] = (p1 - x2) / self.T3
             pm_g = x2 + self.T2 / self.T3 * (np.clip(p1, self.VMIN, self.VMAX) - x2) - self.Dt * dw
             pm = _per_machine(pm_g, ctx.pm0, self.gov_gen, self._gov_all)
         else:
             pm = ctx.pm0
+        if self._gov_ctrl:
+            pm = np.broadcast_to(pm, (x.shape[0], self.n_gen)).copy()
+            for c in self._gov_ctrl:
+                pm[:, c.owners] = c.derivative(x, dx, ctx.p0[..., c.ref], omega[:, c.owners] - 1.0)
 
         r = self._f  # the field machines' currents and field voltages (all of them: a view)
         id_r, iq_r, efd_r = id_[:, r], iq[:, r], efd[..., r]
@@ -728,6 +795,8 @@ class GridModel:
         if self.n_gov:
             v = x[:, self.sl["p1"]]
             np.clip(v, self.VMIN, self.VMAX, out=v)
+        for c in self.controllers:
+            c.clamp(x)
         return x
 
     def bus_angle_rate(self, x, dx, ctx: Context, emf=None):
@@ -789,12 +858,6 @@ def _per_machine(values, held, owners, all_machines):
     out = np.broadcast_to(held, (values.shape[0], held.shape[-1])).copy()
     out[:, owners] = values
     return out
-
-
-def _hold_at_limits(d, x, lo, hi):
-    """Non-windup limit: a state at a limit does not move further out (d set to 0 in place)."""
-    d[((x >= hi) & (d > 0)) | ((x <= lo) & (d < 0))] = 0.0
-    return d
 
 
 def _apply(m, e):
