@@ -1,0 +1,294 @@
+"""GENROU saturation, GENSAL, IEEEG1, SEXS and EXST1: ieee39 with some machines' DYR records replaced
+by the model's, textbook parameters; the physics each model's equations promise."""
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+
+from grid_models.case import DynamicRecord
+from grid_models.controllers import EXST1, SEXS
+from grid_models.dynamics import Fault, GridModel, Topology
+from grid_models.errors import CaseDataError
+from grid_models.io import load_case
+from grid_models.simulate import Scenario, simulate, variable_table
+from estimators.kalman import P0_BASE, Q_BASE
+
+FAULT = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.3, t_clear=0.4)
+GROUP = {"GENROU": "machine", "IEEET1": "exciter", "TGOV1": "governor"}
+SEXS_P = dict(TA_TB=0.1, TB=10.0, K=100.0, TE=0.1, EMIN=-5.0, EMAX=5.0)
+EXST1_P = dict(TR=0.02, VIMAX=0.2, VIMIN=-0.2, TC=1.0, TB=10.0, KA=200.0, TA=0.02, VRMAX=5.0, VRMIN=-4.0,
+               KC=0.05, KF=0.0, TF=1.0)
+# a reheat steam unit (Kundur's fractions 0.3 HP, 0.4 IP, 0.3 LP), 5 % droop
+G1_P = dict(JBUS=0, M=0, K=20.0, T1=0.1, T2=0.0, T3=0.25, UO=0.5, UC=-0.5, PMAX=3.0, PMIN=0.0, T4=0.3, K1=0.3,
+            K2=0.0, T5=7.0, K3=0.4, K4=0.0, T6=0.6, K5=0.3, K6=0.0, T7=0.0, K7=0.0, K8=0.0)
+
+
+def _replaced(group, make, buses=None):
+    """ieee39 with the ``group`` record of the machines at ``buses`` (all: None) replaced by make(record)."""
+    case = load_case("ieee39")
+    dyn = [make(r) if GROUP.get(r.model) == group and (buses is None or r.bus in buses) else r
+           for r in case.dynamics]
+    return dataclasses.replace(case, dynamics=[r for r in dyn if r is not None])
+
+
+def _with(model, group, params, buses):
+    return _replaced(group, lambda r: DynamicRecord(model, r.bus, r.id, dict(params), r.source), buses)
+
+
+def _rest(model):
+    op = model.operating_point()
+    ctx = model.context([(op, Topology())])
+    return op, ctx
+
+
+def _assert_equilibrium(model):
+    op, ctx = _rest(model)
+    assert np.abs(model.derivative(op.x0[None], ctx)).max() < 1e-9
+    assert all(k in Q_BASE and k in P0_BASE for k in model.state_kinds)
+    return op, ctx
+
+
+# ---- GENROU saturation ------------------------------------------------------------------------------
+def _saturated(s1=0.1, s12=0.4, buses=None):
+    return _replaced("machine", lambda r: dataclasses.replace(r, params={**r.params, "S1": s1, "S12": s12}), buses)
+
+
+def test_saturation_is_an_equilibrium_and_needs_more_field_current():
+    plain = GridModel(load_case("ieee39"))
+    sat = GridModel(_saturated())
+    assert not sat._plain and plain._plain
+    op, _ = _assert_equilibrium(sat)
+    op0 = plain.operating_point()
+    # the same power flow, the same terminal voltages: a saturated machine needs a larger Efd
+    np.testing.assert_allclose(op.v0, op0.v0, atol=1e-12)
+    assert np.all(op.efd0 > op0.efd0 + 1e-3)
+    res = simulate(sat, [FAULT], duration=3.0)
+    assert res.stable[0] and res.finite[0]
+
+
+def test_the_saturation_curve_passes_through_s10_and_s12():
+    m = GridModel(_saturated(0.1, 0.4))
+    one = np.ones(len(m.fld))
+    for psi, s in ((1.0, 0.1), (1.2, 0.4)):  # on the d axis: the XadIfd term is Se(psi) psi
+        sat_d, sat_q = m._saturation(psi * one, 0 * one, one)
+        np.testing.assert_allclose(sat_d, s * psi, rtol=1e-12)
+        np.testing.assert_allclose(sat_q, 0.0)
+    _, sat_q = m._saturation(0 * one, one, one)  # on the q axis scaled by (Xq - Xl)/(Xd - Xl)
+    np.testing.assert_allclose(sat_q, 0.1 * (m.Xq - m.Xl) / (m.Xd - m.Xl), rtol=1e-12)
+
+
+def test_zero_saturation_keeps_the_old_path_and_bad_data_is_refused():
+    m = GridModel(_saturated(0.0, 0.0))
+    assert m._plain
+    a = simulate(m, [FAULT], duration=1.0).full_state()
+    b = simulate(GridModel(load_case("ieee39")), [FAULT], duration=1.0).full_state()
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: GENROU saturation.*1.2 S\(1.2\) > S\(1.0\)"):
+        GridModel(_saturated(0.2, 0.0, buses=(30,)))
+
+
+# ---- GENSAL -----------------------------------------------------------------------------------------
+SAL_BUSES = (30, 32, 35)
+
+
+def _gensal(s1=0.0, s12=0.0, buses=SAL_BUSES):
+    keys = ("Tdo_p", "Tdo_pp", "Tqo_pp", "H", "D", "Xd", "Xq", "Xd_p", "Xd_pp", "Xl")
+    return _replaced("machine", lambda r: DynamicRecord("GENSAL", r.bus, r.id, {**{k: r.params[k] for k in keys},
+                                                                                "S1": s1, "S12": s12}, r.source),
+                     buses)
+
+
+def _genrou_like_gensal(buses=SAL_BUSES):
+    """GENROU with X'q = Xq: no transient q winding, E'd stays 0, the one q damper as GENSAL's."""
+    return _replaced("machine", lambda r: dataclasses.replace(r, params={**r.params, "Xq_p": r.params["Xq"]}), buses)
+
+
+def test_gensal_has_no_psi1q_and_rests_at_its_operating_point():
+    m = GridModel(_gensal(0.1, 0.3))
+    assert len(m.sal) == 3 and m.n_states == GridModel(load_case("ieee39")).n_states - 3
+    names = [r["name"] for r in variable_table(m)]
+    g_sal, g_rou = m.gen_names[m.sal[0]], m.gen_names[m.rou[0]]
+    assert f"psi1q_{g_sal}" not in names and f"psi2q_{g_sal}" in names and f"psifd_{g_sal}" in names
+    assert f"psi1q_{g_rou}" in names
+    assert len(names) == 177 - 3
+    _assert_equilibrium(m)
+    # saturation on E'q raises the field voltage the machine needs
+    efd_sat = m.operating_point().efd0
+    efd = GridModel(_gensal()).operating_point().efd0
+    assert np.all(efd_sat[m.sal] > efd[m.sal] + 1e-3)
+    np.testing.assert_allclose(np.delete(efd_sat, m.sal), np.delete(efd, m.sal), rtol=1e-12)
+
+
+def test_gensal_is_genrou_without_a_transient_q_winding():
+    """With X'q = Xq a GENROU's q axis is GENSAL's (the same psi''q equation): the same trajectories."""
+    sal, rou = GridModel(_gensal()), GridModel(_genrou_like_gensal())
+    a = simulate(sal, [FAULT], duration=2.0)
+    b = simulate(rou, [FAULT], duration=2.0)
+    for k in ("delta", "omega", "psifd", "psi1d"):
+        np.testing.assert_allclose(a.states[0][:, sal.idx[k]], b.states[0][:, rou.idx[k]], atol=1e-9)
+    np.testing.assert_allclose(a.v, b.v, atol=1e-9)
+
+
+def test_gensal_first_swing_is_close_to_genrou_with_its_parameters():
+    sal, rou = GridModel(_gensal()), GridModel(load_case("ieee39"))
+    a, b = simulate(sal, [FAULT], duration=1.5), simulate(rou, [FAULT], duration=1.5)
+    d_sal = np.rad2deg(a.states[0][:, sal.idx["delta"]] - a.states[0][:1, sal.idx["delta"]])
+    d_rou = np.rad2deg(b.states[0][:, rou.idx["delta"]] - b.states[0][:1, rou.idx["delta"]])
+    # the rotor angles' excursions from rest agree within 10 % of the largest swing
+    assert np.abs(d_sal - d_rou).max() < 0.1 * np.abs(d_rou).max()
+
+
+# ---- IEEEG1 -----------------------------------------------------------------------------------------
+def test_ieeeg1_rests_and_sits_on_its_droop_line():
+    m = GridModel(_with("IEEEG1", "governor", G1_P, None))
+    assert len(m.idx["g1_gv"]) == 10 and len(m.idx["g1_x7"]) == 0  # T7 = 0: no fourth stage state
+    op, ctx = _assert_equilibrium(m)
+    # a droop equilibrium by hand: omega = 1 + dw, GV = P0 - K dw and every stage at GV
+    dw = -2e-3
+    x = op.x0[None].copy()
+    c = m.controllers[0]
+    gv = op.p0 - c.K * dw
+    x[0, m.idx["omega"]] = 1.0 + dw
+    x[0, m.idx["g1_ll"]] = dw
+    x[0, m.idx["g1_gv"]] = gv
+    for s in ("g1_x4", "g1_x5", "g1_x6"):
+        x[0, m.idx[s]] = gv
+    dx = m.derivative(x, ctx)
+    for s in ("g1_ll", "g1_gv", "g1_x4", "g1_x5", "g1_x6"):
+        np.testing.assert_allclose(dx[0, m.idx[s]], 0.0, atol=1e-12)
+    pm = c.derivative(x, np.empty_like(x), op.p0[None], np.full((1, 10), dw))[0]
+    np.testing.assert_allclose(pm, op.pm0 - c.K * (c.K1 + c.K3 + c.K5 + c.K7) * dw, rtol=1e-12)
+
+
+def test_ieeeg1_valve_is_rate_limited_and_a_trip_settles_on_the_droop():
+    m = GridModel(_with("IEEEG1", "governor", G1_P, None))
+    op, ctx = _rest(m)
+    dx = m.derivative(op.x0[None], dataclasses.replace(ctx, p0=ctx.p0 + 1.0))  # a large reference step
+    np.testing.assert_allclose(dx[0, m.idx["g1_gv"]], G1_P["UO"])  # opens at UO, not (P0 - GV)/T3 = 4 p.u./s
+    scen = Scenario(fault=Fault(branch="26-29", location=0.5), t_fault=1.0, t_clear=1.08, trip=True)
+    res = simulate(m, [scen], duration=40.0)
+    assert res.stable[0]
+    x_end = res.states[0, -1]
+    w = x_end[m.idx["omega"]]
+    assert np.ptp(w) < 1e-6 and abs(w.mean() - 1) > 1e-5
+    c = m.controllers[0]
+    pm = c.derivative(x_end[None], np.empty((1, m.n_states)), op.p0[None], w[None] - 1.0)[0]
+    np.testing.assert_allclose(pm, op.pm0 - c.K * (c.K1 + c.K3 + c.K5 + c.K7) * (w - 1), atol=1e-5)
+
+
+def test_ieeeg1_cross_compound_is_refused():
+    bad = _with("IEEEG1", "governor", {**G1_P, "JBUS": 31, "M": 1, "K2": 0.2, "K1": 0.1}, (30,))
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: IEEEG1 of G\d+: .*second machine"):
+        GridModel(bad)
+
+
+# ---- SEXS -------------------------------------------------------------------------------------------
+def _block_response(ctrl, vt, vref, t_end, dt=1e-4):
+    """Integrate one exciter block alone (RK4) at a constant terminal voltage; returns its Efd(t)."""
+    names = [n for n, _ in ctrl.blocks()]
+    sizes = [len(h) for _, h in ctrl.blocks()]
+    pos = np.cumsum([0] + sizes)
+    ctrl.sl = {n: slice(int(a), int(b)) for n, a, b in zip(names, pos[:-1], pos[1:])}
+    idx = {n: np.arange(a, b) for n, a, b in zip(names, pos[:-1], pos[1:])}
+    x = np.zeros((1, pos[-1]))
+    vref0 = ctrl.init(x[0], idx, np.full(ctrl.n, 2.0), np.full(ctrl.n, vt), np.full(ctrl.n, 2.0))
+    vt_b, xad = np.full((1, ctrl.n), vt), np.full((1, ctrl.n), 2.0)
+
+    def f(y):
+        d = np.empty_like(y)
+        ctrl.derivative(y, d, vref0 + vref, vt_b, xad)
+        return d
+
+    out = []
+    for _ in range(int(round(t_end / dt))):
+        k1 = f(x)
+        k2 = f(x + dt / 2 * k1)
+        k3 = f(x + dt / 2 * k2)
+        k4 = f(x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        ctrl.clamp(x)
+        d = np.empty_like(x)
+        out.append(ctrl.derivative(x, d, vref0 + vref, vt_b, xad)[0, 0])
+    return vref0, np.array(out)
+
+
+def _one(cls, params):
+    return cls([0], [DynamicRecord(cls.model, 1, "1", dict(params), "test:1")], ["G"])
+
+
+def test_sexs_step_response_follows_lead_lag_and_lag():
+    m = GridModel(_with("SEXS", "exciter", SEXS_P, (30, 32, 35)))
+    assert len(m.idx["sexs_efd"]) == 3 and m.n_exc == 7
+    _assert_equilibrium(m)
+    res = simulate(m, [FAULT], duration=3.0)
+    assert res.stable[0] and res.finite[0]
+    # a 1e-3 reference step: the lead-lag passes TA/TB of it at once, then K/(1 + sTE) lags it by TE
+    ctrl = _one(SEXS, SEXS_P)
+    _, efd = _block_response(ctrl, 1.0, 1e-3, 0.5)
+    k, te, tb = SEXS_P["K"], SEXS_P["TE"], SEXS_P["TB"]
+    ta = SEXS_P["TA_TB"] * tb
+    t = 1e-4 * np.arange(1, len(efd) + 1)
+    # K (1 + sTA)/((1 + sTB)(1 + sTE)) on a step: the fast TE mode carries (TA - TE)/(TB - TE) of it
+    exact = k * 1e-3 * (1 - (tb - ta) / (tb - te) * np.exp(-t / tb) - (ta - te) / (tb - te) * np.exp(-t / te))
+    np.testing.assert_allclose(efd - 2.0, exact, rtol=1e-6, atol=1e-9)
+    # and in the end all of K times the step (TB = 10 s: the lead-lag's slow part)
+    _, efd_long = _block_response(ctrl, 1.0, 1e-3, 60.0, dt=5e-3)
+    assert efd_long[-1] - 2.0 == pytest.approx(k * 1e-3, rel=0.01)
+    # a large step rests on EMAX
+    _, efd_hi = _block_response(ctrl, 1.0, 0.5, 1.0, dt=1e-3)
+    assert efd_hi[-1] == SEXS_P["EMAX"]
+
+
+def test_sexs_with_te_zero_is_refused():
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: SEXS of G\d+: TE = 0"):
+        GridModel(_with("SEXS", "exciter", {**SEXS_P, "TE": 0.0}, (30,)))
+
+
+# ---- EXST1 ------------------------------------------------------------------------------------------
+def test_exst1_rests_and_its_regulator_lags_by_ta():
+    m = GridModel(_with("EXST1", "exciter", EXST1_P, (31, 33, 36)))
+    assert len(m.idx["st1_va"]) == 3 and len(m.idx["st1_vm"]) == 3
+    _assert_equilibrium(m)
+    res = simulate(m, [FAULT], duration=3.0)
+    assert res.stable[0] and res.finite[0]
+    # no lead-lag, no feedback: Efd = VA follows KA times the error with the time constant TA
+    p = {**EXST1_P, "TB": 0.0, "TC": 0.0, "TR": 0.0, "KC": 0.0}
+    _, efd = _block_response(_one(EXST1, p), 1.0, 1e-3, 0.2, dt=1e-4)
+    j = int(round(p["TA"] / 1e-4)) - 1
+    assert efd[j] - 2.0 == pytest.approx(p["KA"] * 1e-3 * (1 - np.exp(-1)), rel=1e-3)
+    assert efd[-1] - 2.0 == pytest.approx(p["KA"] * 1e-3, rel=1e-3)
+
+
+def test_exst1_ceiling_is_vt_vrmax_less_the_commutating_drop():
+    p = {**EXST1_P, "TB": 0.0, "TC": 0.0}
+    ctrl = _one(EXST1, p)
+    _, efd = _block_response(ctrl, 0.9, 0.15, 0.3)  # a step to VIMAX-limited error: VA heads to KA VIMAX
+    assert efd[-1] == pytest.approx(0.9 * p["VRMAX"] - p["KC"] * 2.0, rel=1e-12)
+
+
+@pytest.mark.skipif(shutil.which("andes") is None, reason="ANDES is not installed (pip install 'dsebench[andes]')")
+def test_saturated_genrou_and_ieeeg1_swing_as_andes_swings_them(tmp_path):
+    import grid_models.andes_world as aw
+
+    case = _replaced("governor", lambda r: DynamicRecord("IEEEG1", r.bus, r.id, dict(G1_P), r.source),
+                     (30, 34, 37))
+    sat = dict(S1=0.1, S12=0.4)
+    case = dataclasses.replace(case, dynamics=[dataclasses.replace(r, params={**r.params, **sat})
+                                               if r.model == "GENROU" else r for r in case.dynamics])
+    base = aw.convert_case(case, tmp_path / "case")
+    lines = aw.line_index(case, base)
+    sim = {"duration": 3.0, "rate": 50.0, "dt": 0.005, "pmu_tf": 0.05}
+    sc = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.5, t_clear=0.6, trip=False)
+    res = aw.run_scenario(case, base, lines, sc, sim, n_frames=151)
+    assert res["status"] == "ok", res["reason"]
+    X = res["X"].astype(float)
+    model = GridModel(case)
+    own = simulate(model, [sc], duration=3.0).full_state()[0]
+    names = [r["name"] for r in variable_table(model)]
+    np.testing.assert_allclose(X[:25], own[:25], atol=1e-4 * 180 / np.pi)  # the same equilibrium
+    for g in ("G01", "G05", "G08"):
+        j = names.index(f"omega_{g}")
+        dw_a, dw_d = X[:, j] - 1, own[:, j] - 1
+        assert np.linalg.norm(dw_a - dw_d) / np.linalg.norm(dw_d) < 0.15
