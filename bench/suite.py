@@ -281,9 +281,13 @@ def load_suite(spec: str) -> Suite:
     delay = ev.get("breaker_delay", 0)
     if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
         _fail(path, "evaluation.breaker_delay", f"breaker delay {delay!r} must be a whole number of frames >= 0")
+    from grid_models.dataset import preset_spec
     from grid_models.io import load_case
 
-    case = load_case("ieee39")
+    try:  # the layouts and the estimators' parameters are checked against the dataset's own case
+        case = load_case(preset_spec(ds.get("preset", "paper")).case)
+    except DsebenchError as exc:
+        _fail(path, "dataset.preset", str(exc))
     _check_layouts(path, sweep["layout"], specs, case)
     suite = Suite(data.get("name", path.stem), path, data.get("description", ""), ds, ev, specs, sweep)
     _check_estimator_params(path, suite, case)

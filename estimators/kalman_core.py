@@ -91,19 +91,24 @@ class BatchUKF(UnscentedKalmanFilter):
 
     def update(self, z, R=None, UT=None, hx=None, **hx_args):
         """filterpy's UKF update, step for step, with the sigma points measured in one batched call
-        (filterpy calls hx once per sigma point in a Python loop)."""
+        (filterpy calls hx once per sigma point in a Python loop), and the gain applied through S's
+        Cholesky factor (a non-positive-definite S raises ``LinAlgError``: the filter has diverged)."""
         if z is None:
             return super().update(z, R, UT, hx, **hx_args)
         R = self.R if R is None else (np.eye(self._dim_z) * R if np.isscalar(R) else R)
         UT = self._ut if UT is None else UT
         self.sigmas_h = np.atleast_2d(self._hx_batch(self.sigmas_f))
         zp, self.S = UT(self.sigmas_h, self.Wm, self.Wc, R, self.z_mean, self.residual_z)
-        self.SI = self.inv(self.S)
         Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
-        self.K = Pxz @ self.SI
         self.y = self.residual_z(z, zp)
-        self.x = self.state_add(self.x, self.K @ self.y)
-        self.P = self.P - self.K @ self.S @ self.K.T
+        # filterpy's K = Pxz S^-1, x += K y, P -= K S K', through S = L L' (as ekf_update): with
+        # W = L^-1 Pxz' (m, n), K y = W' (L^-1 y) and K S K' = W' W; S is never inverted, K never formed
+        L = scipy.linalg.cholesky(self.S, lower=True, check_finite=False)
+        W = scipy.linalg.solve_triangular(L, Pxz.T, lower=True, check_finite=False)
+        self.x = self.state_add(self.x, W.T @ scipy.linalg.solve_triangular(L, self.y, lower=True,
+                                                                              check_finite=False))
+        self.P = self.P - W.T @ W
+        self.SI = self.K = None  # not formed (see above); nothing reads them
         self.z = np.array(z, copy=True)
         self.x_post, self.P_post = self.x.copy(), self.P.copy()
         self._log_likelihood = self._likelihood = self._mahalanobis = None
