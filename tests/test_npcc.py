@@ -131,3 +131,16 @@ def test_mismatch_worlds_perturb_gencls_and_ieeex1(npcc_dir):
     g = cls[0]
     nom = case.dynamic(g, "machine").params["H"]
     assert np.isclose(out.dynamic(out.generator(g.name), "machine").params["H"], nom * f[g.name]["H"])
+
+
+def test_simulate_npcc_from_the_cli(npcc_dir, tmp_path):
+    import pandas as pd
+
+    from bench.cli import main
+
+    out = tmp_path / "traj.csv"
+    assert main(["simulate", "--case", "npcc", "--fault-line", "7-15", "--fault-location", "0.5", "--clear", "0.1",
+                 "--trip", "--duration", "2", "--out", str(out)]) == 0
+    df = pd.read_csv(out)
+    assert df.shape == (101, 1 + 624) and np.isfinite(df.to_numpy()).all()
+    assert df["V_140"].iloc[0] > 0.9 and df["V_07"].min() < df["V_07"].iloc[0]  # the fault's sag at bus 7

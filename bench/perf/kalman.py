@@ -1,11 +1,12 @@
-"""Benchmark: per-step latency of the EKF and UKF on the full 39-bus model, one CPU core.
+"""Benchmark: per-step latency of the EKF and UKF on the full model of a case, one CPU core.
 
-    python bench/perf/kalman.py [--layout A5] [--frames 150]
+    python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layout A5] [--frames 150] [--profile]
 
 Prints p50/p99 per PMU frame (20 ms) of: our EKF and UKF (batched model calls), and as the
 baseline the straightforward filterpy loop: filterpy's UnscentedKalmanFilter calling the
 same process and measurement functions once per sigma point (and an EKF whose Jacobians are
-built one state at a time). Runs on one core: BLAS threads are pinned to 1 before numpy loads.
+built one state at a time). Runs on one core: BLAS threads are pinned to 1 before numpy loads. ``--profile`` prints where
+the time of our filters' steps goes (cProfile, by own time).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np  # noqa: E402
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter  # noqa: E402
 
 
-def _problem(layout_name, alpha=0.05):
+def _problem(layout_name, alpha=0.05, case_name="ieee39"):
     from estimators.base import Problem, Trajectories
     from grid_models.dynamics import Fault, GridModel
     from grid_models.io import load_case
@@ -30,10 +31,13 @@ def _problem(layout_name, alpha=0.05):
     from grid_models.pmu import PMUModel, channel_names, measure
     from grid_models.simulate import Scenario, simulate, variable_table
 
-    case = load_case("ieee39")
+    case = load_case(case_name)
     model = GridModel(case)
     layout = resolve_layout(layout_name, case)
-    scen = Scenario(fault=Fault(branch="16-17", location=0.4), t_fault=1.0, t_clear=1.1, trip=True)
+    # ieee39: line 16-17; another case: its first line in service
+    line = "16-17" if case_name == "ieee39" else next(
+        n for n, b in zip(model.branch_names, case.branches) if b.in_service and not b.transformer)
+    scen = Scenario(fault=Fault(branch=line, location=0.4), t_fault=1.0, t_clear=1.1, trip=True)
     res = simulate(model, [scen], duration=4.0)
     vt = variable_table(model)
     names = [v["name"] for v in vt]
@@ -110,21 +114,40 @@ def _naive_ekf_times(est, Z, scen, frames):
     return np.array(times) * 1e3
 
 
+def _profile(name, est, Z, scen, frames):
+    import cProfile
+    import pstats
+
+    prof = cProfile.Profile()
+    state = est.init_state(scen)
+    for t in range(frames):
+        if t == 1:
+            prof.enable()
+        state, _ = est.step(state, Z[t])
+    prof.disable()
+    print(f"--- {name}: where {frames - 1} steps spend their time (own time, top 12)")
+    pstats.Stats(prof).sort_stats("tottime").print_stats(12)
+
+
 def main():
     from estimators.kalman import EKF, UKF
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", default="ieee39", help="a built-in case or a case file (default ieee39)")
     ap.add_argument("--layout", default="A5")
+    ap.add_argument("--profile", action="store_true", help="also print where our filters' step time goes")
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--baseline-frames", type=int, default=20)
     args = ap.parse_args()
-    problem, data, scen = _problem(args.layout)
+    problem, data, scen = _problem(args.layout, case_name=args.case)
     Z = data.Z[0]
-    print(f"layout {args.layout} ({len(problem.layout)} PMUs), one CPU core, per 20 ms frame:")
+    print(f"{args.case}, layout {args.layout} ({len(problem.layout)} PMUs), one CPU core, per 20 ms frame:")
     rows = []
     for name, cls in (("EKF", EKF), ("UKF", UKF)):
         est = cls().fit(problem)
         ours = _time_steps(est, Z, scen, args.frames)
+        if args.profile:
+            _profile(name, est, Z, scen, min(args.frames, 40))
         base = (_naive_ekf_times if name == "EKF" else _naive_ukf_times)(est, Z, scen, args.baseline_frames)
         n = est.q_.size
         rows.append((name, n, ours, base))
@@ -132,7 +155,8 @@ def main():
         print(f"  {name} (n = {n} states): p50 {np.percentile(ours, 50):6.2f} ms, p99 {np.percentile(ours, 99):6.2f} ms"
               f"   | straightforward filterpy loop: p50 {np.percentile(base, 50):7.1f} ms, "
               f"p99 {np.percentile(base, 99):7.1f} ms   -> {np.median(base) / np.median(ours):.0f}x")
-    print("  target: under 5 ms (aim 2 ms), well inside the 20 ms frame")
+    print("  targets: ieee39 under 5 ms; npcc EKF 10 ms, UKF 20 ms p50 (DSET: 71-198 ms per UKF step), "
+          "inside the 20 ms frame")
 
 
 if __name__ == "__main__":
