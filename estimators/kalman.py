@@ -91,13 +91,15 @@ Q_BASE = {"delta": 6e-4, "omega": 6e-5, "psifd": 6e-4, "psi1d": 6e-4, "psi1q": 6
           # the other exciters' and governors' states, at the level of their IEEET1/TGOV1 counterparts
           # (regulator outputs as vr, field voltages, transducers, lead-lags and feedbacks as efd, valves as p1)
           "ll": 6e-4, "sexs_ll": 6e-4, "sexs_efd": 6e-4, "st1_vm": 6e-4, "st1_ll": 6e-4, "st1_va": 6e-3,
-          "st1_xf": 6e-4, "g1_ll": 6e-4, "g1_gv": 6e-4, "g1_x4": 6e-4, "g1_x5": 6e-4, "g1_x6": 6e-4, "g1_x7": 6e-4}
+          "st1_xf": 6e-4, "st3_vc": 6e-4, "st3_ll": 6e-4, "st3_vr": 6e-3, "st3_vm": 6e-4,
+          "g1_ll": 6e-4, "g1_gv": 6e-4, "g1_x4": 6e-4, "g1_x5": 6e-4, "g1_x6": 6e-4, "g1_x7": 6e-4}
 #: initial standard deviation per kind of state
 P0_BASE = {"delta": 0.01, "omega": 1e-4, "psifd": 0.01, "psi1d": 0.01, "psi1q": 0.01, "psi2q": 0.01,
            "vr": 0.1, "efd": 0.01, "xf": 0.01, "vm": 0.01, "p1": 0.01, "x2": 0.01, "lag": 0.01,
            # the other exciters' and governors' states, as their IEEET1/TGOV1 counterparts (see Q_BASE)
            "ll": 0.01, "sexs_ll": 0.01, "sexs_efd": 0.01, "st1_vm": 0.01, "st1_ll": 0.01, "st1_va": 0.1,
-           "st1_xf": 0.01, "g1_ll": 0.01, "g1_gv": 0.01, "g1_x4": 0.01, "g1_x5": 0.01, "g1_x6": 0.01, "g1_x7": 0.01}
+           "st1_xf": 0.01, "st3_vc": 0.01, "st3_ll": 0.01, "st3_vr": 0.1, "st3_vm": 0.01,
+           "g1_ll": 0.01, "g1_gv": 0.01, "g1_x4": 0.01, "g1_x5": 0.01, "g1_x6": 0.01, "g1_x7": 0.01}
 #: PMU accuracy floor per channel kind (V p.u., theta deg, f p.u.)
 R_FLOOR = {"V": 1e-3, "theta": 0.05, "f": 1e-4}
 #: a state outside these bounds is a diverged filter, whatever its covariance says

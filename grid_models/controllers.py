@@ -10,6 +10,9 @@ their sources are in ``docs/simulator.md``.
 - :class:`EXST1`: PSS/E's EXST1, the IEEE (1981/1992) ST1 static exciter: transducer lag, input
   limit, lead-lag, KA/(1 + sTA), the output limited to [Vt VRMIN, Vt VRMAX - KC XadIfd], rate
   feedback from Efd.
+- :class:`ESST3A`: PSS/E's ESST3A, the IEEE 421.5 ST3A static exciter: transducer lag, input limit,
+  lead-lag, KA/(1 + sTA), an inner field-voltage loop KM/(1 + sTM) with feedback min(KG Efd, VGMAX),
+  Efd = VB VM from a potential or compound source VE through the rectifier regulation FEX.
 - :class:`IEEEG1`: the IEEE Type 1 steam governor and turbine of PSS/E's IEEEG1 (the high-pressure
   outputs K1, K3, K5, K7 drive the machine; the low-pressure outputs of a cross-compound unit's
   second machine, K2, K4, K6, K8, are refused where nonzero).
@@ -46,6 +49,7 @@ class Controller:
     model = ""
     group = ""  # "exciter" | "governor"
     needs_ifd = False
+    needs_phasors = False  # an exciter given the terminal voltage and current phasors (vt_c, it_c)
 
     def __init__(self, owners, recs, names):
         self.owners = np.asarray(owners, dtype=int)
@@ -168,6 +172,122 @@ class EXST1(Controller):
         pass  # no non-windup state: the limit acts on the output
 
 
+def fex(i_n):
+    """The rectifier regulation FEX(IN) of IEEE Std 421.5 Annex D (IN = KC Ifd / VE): 1 for IN <= 0,
+    1 - 0.577 IN up to 0.433, sqrt(0.75 - IN^2) up to 0.75, 1.732 (1 - IN) up to 1, and 0 beyond."""
+    i_n = np.asarray(i_n, dtype=float)
+    return np.where(i_n <= 0.0, 1.0,
+                    np.where(i_n <= 0.433, 1.0 - 0.577 * i_n,
+                             np.where(i_n < 0.75, np.sqrt(np.maximum(0.75 - i_n**2, 0.0)),
+                                      np.where(i_n <= 1.0, 1.732 * (1.0 - i_n), 0.0))))
+
+
+class ESST3A(Controller):
+    """TR dVc/dt = Vt - Vc; u = clip(Vref - Vc, VIMIN, VIMAX); (1 + sTC)/(1 + sTB);
+    TA dVR/dt = KA y - VR (non-windup VRMIN..VRMAX; VR = clip(KA y) when TA = 0);
+    TM dVM/dt = KM (VR - VG) - VM (non-windup VMMIN..VMMAX); Efd = VB VM, VG = min(KG Efd, VGMAX);
+    VB = min(VE FEX(KC XadIfd / VE), VBMAX), VE = |KP e^(j THETAP) Vt + j (KI + KP e^(j THETAP) XL) It|."""
+
+    model, group = "ESST3A", "exciter"
+    needs_phasors = True  # VE takes the terminal voltage and current phasors
+
+    def __init__(self, owners, recs, names):
+        super().__init__(owners, recs, names)
+        for k in ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI",
+                  "VBMAX", "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"):
+            setattr(self, k, _col(recs, k))
+        _refuse_where(~(self.TM > 0), recs, names, "TM = 0 closes the inner loop algebraically (VM = KM (VR - KG "
+                      "VB VM)), which is not simulated; give TM > 0")
+        _refuse_where(~(self.KP > 0) & ~(self.KI > 0), recs, names, "KP = KI = 0: the rectifier has no power source")
+        for lo, hi in (("VIMIN", "VIMAX"), ("VRMIN", "VRMAX"), ("VMMIN", "VMMAX")):
+            _refuse_where(getattr(self, lo) > getattr(self, hi), recs, names, f"{lo} > {hi}")
+        self.kp_c = self.KP * np.exp(1j * np.deg2rad(self.THETAP))  # KP at angle THETAP (degrees in the DYR)
+        self.ki_c = 1j * (self.KI + self.kp_c * self.XL)
+        self.tr = np.flatnonzero(self.TR > 0)  # devices with a transducer lag
+        self.ll = np.flatnonzero(self.TB > 0)  # devices with a lead-lag
+        self.ta = np.flatnonzero(self.TA > 0)  # devices with a regulator lag (else VR = clip(KA y))
+        self.needs_ifd = bool(np.any(self.KC > 0))
+
+    def blocks(self):
+        return [("st3_vc", self.tr), ("st3_ll", self.ll), ("st3_vr", self.ta), ("st3_vm", np.arange(self.n))]
+
+    def ve(self, vt_c, it_c):
+        """The power source's voltage VE = |KP Vt + j (KI + KP XL) It| (machine base phasors)."""
+        return np.abs(self.kp_c * vt_c + self.ki_c * it_c)
+
+    def vb(self, ve, xad):
+        """The rectifier's available voltage VB = min(VE FEX(KC XadIfd / VE), VBMAX)."""
+        if xad is None:
+            f = 1.0
+        else:
+            f = fex(self.KC * xad / np.maximum(ve, 1e-12))
+        return np.minimum(ve * f, self.VBMAX)
+
+    @staticmethod
+    def _phasors(vt, vt_c, it_c):
+        if vt_c is None:  # a potential source at the terminal voltage alone (no current)
+            return vt, np.zeros_like(vt)
+        return vt_c, it_c
+
+    def init(self, x0, idx, efd0, vt0, xad0=None, vt_c=None, it_c=None):
+        vt_c, it_c = self._phasors(vt0, vt_c, it_c)
+        ve0 = self.ve(vt_c, it_c)
+        vb0 = self.vb(ve0, xad0 if self.needs_ifd else None)
+        for k in np.flatnonzero(~(vb0 > 0)):
+            raise CaseDataError(f"{self.recs[k].source}: {self.model} of {self.names[k]}: the rectifier delivers "
+                                f"no voltage at the initial field current (VE = {ve0[k]:.4f}, KC XadIfd / VE = "
+                                f"{self.KC[k] * (xad0[k] if xad0 is not None else 0.0) / max(ve0[k], 1e-12):.4f})")
+        vm0 = efd0 / vb0  # Efd = VB VM with VB known at rest: no iteration needed
+        self._bad_init((vm0 < self.VMMIN - 1e-9) | (vm0 > self.VMMAX + 1e-9), "inner loop output VM = Efd/VB",
+                       vm0, self.VMMIN, self.VMMAX)
+        vg0 = np.minimum(self.KG * efd0, self.VGMAX)
+        vr0 = vm0 / self.KM + vg0
+        self._bad_init((vr0 < self.VRMIN - 1e-9) | (vr0 > self.VRMAX + 1e-9), "regulator output VR", vr0,
+                       self.VRMIN, self.VRMAX)
+        u0 = vr0 / self.KA
+        self._bad_init((u0 < self.VIMIN - 1e-9) | (u0 > self.VIMAX + 1e-9), "voltage error VR/KA", u0,
+                       self.VIMIN, self.VIMAX)
+        x0[idx["st3_vc"]] = vt0[self.tr]
+        x0[idx["st3_ll"]] = u0[self.ll]
+        x0[idx["st3_vr"]] = vr0[self.ta]
+        x0[idx["st3_vm"]] = vm0
+        return vt0 + u0
+
+    def derivative(self, x, dx, vref, vt, xad=None, vt_c=None, it_c=None):
+        sl = self.sl
+        vc = vt
+        if self.tr.size:
+            vc = vt.copy()
+            vc[:, self.tr] = x[:, sl["st3_vc"]]
+            dx[:, sl["st3_vc"]] = (vt[:, self.tr] - x[:, sl["st3_vc"]]) / self.TR[self.tr]
+        y = np.clip(vref - vc, self.VIMIN, self.VIMAX)
+        if self.ll.size:
+            y = y.copy()
+            y[:, self.ll], dx[:, sl["st3_ll"]] = _lead_lag(x[:, sl["st3_ll"]], y[:, self.ll], self.TC[self.ll],
+                                                           self.TB[self.ll])
+        vr = self.KA * y  # TA = 0: the regulator's output is its limited input times KA
+        if self.ta.size:
+            xr = x[:, sl["st3_vr"]]
+            d = (vr[:, self.ta] - xr) / self.TA[self.ta]
+            dx[:, sl["st3_vr"]] = _hold_at_limits(d, xr, self.VRMIN[self.ta], self.VRMAX[self.ta])
+            vr = vr.copy()
+            vr[:, self.ta] = xr
+        vr = np.clip(vr, self.VRMIN, self.VRMAX)
+        vm = x[:, sl["st3_vm"]]
+        vt_c, it_c = self._phasors(vt, vt_c, it_c)
+        efd = self.vb(self.ve(vt_c, it_c), xad) * np.clip(vm, self.VMMIN, self.VMMAX)
+        vg = np.minimum(self.KG * efd, self.VGMAX)
+        d = (self.KM * (vr - vg) - vm) / self.TM
+        dx[:, sl["st3_vm"]] = _hold_at_limits(d, vm, self.VMMIN, self.VMMAX)
+        return efd
+
+    def clamp(self, x):
+        v = x[:, self.sl["st3_vr"]]
+        np.clip(v, self.VRMIN[self.ta], self.VRMAX[self.ta], out=v)
+        v = x[:, self.sl["st3_vm"]]
+        np.clip(v, self.VMMIN, self.VMMAX, out=v)
+
+
 # ---- governors -------------------------------------------------------------------------------------
 class IEEEG1(Controller):
     """T1 dx/dt = dw - x, y = K (x + (T2/T1)(dw - x)) (y = K dw when T1 = 0);
@@ -240,4 +360,4 @@ class IEEEG1(Controller):
 
 
 #: DYR model name -> class, in the order their blocks follow IEEET1's and TGOV1's in the state vector
-CONTROLLERS = {c.model: c for c in (SEXS, EXST1, IEEEG1)}
+CONTROLLERS = {c.model: c for c in (SEXS, EXST1, ESST3A, IEEEG1)}

@@ -182,6 +182,37 @@ EXST1 = ModelSpec(
     ),
 )
 
+ESST3A = ModelSpec(
+    "ESST3A",
+    "exciter",
+    "IEEE Type ST3A static exciter (PSS/E's ESST3A): potential- or compound-source controlled rectifier "
+    "with an inner field-voltage loop (KM, TM, KG)",
+    (),
+    (
+        Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
+        Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
+        Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
+        Param("KM", "p.u.", "forward gain of the inner field-voltage loop", "pos"),
+        Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
+        Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
+        Param("KA", "p.u.", "regulator gain", "pos"),
+        Param("TA", "s", "regulator time constant (0: no regulator lag)", "nonneg"),
+        Param("VRMAX", "p.u.", "regulator output upper limit", "any"),
+        Param("VRMIN", "p.u.", "regulator output lower limit", "any"),
+        Param("KG", "p.u.", "feedback gain of the inner field-voltage loop", "nonneg"),
+        Param("KP", "p.u.", "potential circuit gain (magnitude of KP at angle THETAP)", "nonneg"),
+        Param("KI", "p.u.", "compound (current) circuit gain", "nonneg"),
+        Param("VBMAX", "p.u.", "maximum available exciter voltage", "pos"),
+        Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg"),
+        Param("XL", "p.u.", "reactance of the potential source", "nonneg"),
+        Param("VGMAX", "p.u.", "upper limit of the inner loop's feedback KG Efd", "any"),
+        Param("THETAP", "deg", "potential circuit phase angle", "any"),
+        Param("TM", "s", "time constant of the inner field-voltage loop", "nonneg"),
+        Param("VMMAX", "p.u.", "inner loop output upper limit", "any"),
+        Param("VMMIN", "p.u.", "inner loop output lower limit", "any"),
+    ),
+)
+
 IEEEG1 = ModelSpec(
     "IEEEG1",
     "governor",
@@ -234,8 +265,8 @@ IEEEST = ModelSpec(
     ),
 )
 
-MODELS: dict[str, ModelSpec] = {m.name: m for m in (GENROU, GENSAL, GENCLS, IEEET1, IEEEX1, SEXS, EXST1, TGOV1,
-                                                     IEEEG1, IEEEST)}
+MODELS: dict[str, ModelSpec] = {m.name: m for m in (GENROU, GENSAL, GENCLS, IEEET1, IEEEX1, SEXS, EXST1, ESST3A,
+                                                     TGOV1, IEEEG1, IEEEST)}
 MODEL_GROUP: dict[str, str] = {m.name: m.group for m in MODELS.values()}
 
 

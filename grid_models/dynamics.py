@@ -1,5 +1,5 @@
 """The dynamic model of a case: GENROU, GENSAL and GENCLS machines, IEEET1/IEEEX1 exciters (and SEXS,
-EXST1 in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
+EXST1, ESST3A in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
 constant-impedance (or ZIP) loads and an algebraic network, as batched numpy functions.
 
 This is the public model interface the simulator and the Kalman filters share.
@@ -23,9 +23,10 @@ block          meaning                                                 per
 ``vm``         voltage transducer output (only where TR > 0)           exciter
 ``p1``         governor valve position                                 governor
 ``x2``         reheater lag state                                      governor
-``sexs_*``,    SEXS, EXST1 and IEEEG1 states, one block set per model
-``st1_*``,     (:mod:`grid_models.controllers`), after the blocks
-``g1_*``       above
+``sexs_*``,    SEXS, EXST1, ESST3A and IEEEG1 states, one block set per
+``st1_*``,     model (:mod:`grid_models.controllers`), after the blocks
+``st3_*``,     above
+``g1_*``
 =============  =====================================================  ========
 
 GENSAL machines have psifd, psi1d and psi2q (= psi''q) but no psi1q; GENCLS machines none of the four.
@@ -188,7 +189,7 @@ class GridModel:
     ----------
     case : GridCase
         Every in-service generator needs a machine record (GENROU, GENSAL or GENCLS); an exciter
-        (IEEET1, IEEEX1, SEXS, EXST1) and a governor (TGOV1, IEEEG1) are optional (without them field
+        (IEEET1, IEEEX1, SEXS, EXST1, ESST3A) and a governor (TGOV1, IEEEG1) are optional (without them field
         voltage / mechanical power stay constant). Any other model is refused, naming its DYR line.
     load_model : ``"impedance"``, a (z, i, p) tuple of fractions summing to 1 (ZIP), or an
         (n_bus, 3) array of such fractions, one row per bus in the order of ``case.buses``
@@ -333,7 +334,7 @@ class GridModel:
         self.n_gov = len(gp)
         self.R, self.T1, self.VMAX, self.VMIN = _col(gp, "R"), _col(gp, "T1"), _col(gp, "VMAX"), _col(gp, "VMIN")
         self.T2, self.T3, self.Dt = _col(gp, "T2"), _col(gp, "T3"), _col(gp, "Dt")
-        # SEXS, EXST1, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
+        # SEXS, EXST1, ESST3A, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
         self.controllers = [CONTROLLERS[name]([k for k, _ in devs], [r for _, r in devs],
                                               [self.gen_names[k] for k, _ in devs])
                             for name, devs in ctrl.items() if devs]
@@ -532,7 +533,8 @@ class GridModel:
         for c in self.controllers:  # at rest XadIfd = Efd
             o = c.owners
             if c.group == "exciter":
-                vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o]))
+                ph = {"vt_c": vt[o], "it_c": i_m[o]} if c.needs_phasors else {}
+                vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o], **ph))
             else:
                 p0s.append(c.init(x0, self.idx, te[o]))
         vref, p0 = (np.concatenate(v) if len(v) > 1 else v[0] for v in (vrefs, p0s))
@@ -721,8 +723,9 @@ class GridModel:
                 if c.needs_ifd and xad is None:
                     f = self._f
                     xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
+                ph = {"vt_c": vt[:, c.owners], "it_c": i_m[:, c.owners]} if c.needs_phasors else {}
                 efd[:, c.owners] = c.derivative(x, dx, ctx.vref[..., c.ref], vabs_all[:, c.owners],
-                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None)
+                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None, **ph)
         if self.n_gov:
             p1, x2 = x[:, i["p1"]], x[:, i["x2"]]
             dw = (omega if self._gov_all else omega[:, self.gov_gen]) - 1.0

@@ -26,7 +26,7 @@ nominal case that every estimator is given. Each factor is 1 + u, u ~ U[-m, m], 
   composition is drawn additively, I-share = m u1, P-share = m u2 with u1, u2 ~ U[0, 1] (scaled
   down to sum to 1 where they exceed it), Z-share = the rest.
 
-Not perturbed (their records pass through unchanged): GENSAL, SEXS, EXST1 and IEEEG1, and the
+Not perturbed (their records pass through unchanged): GENSAL, SEXS, EXST1, ESST3A and IEEEG1, and the
 saturation data of every machine; ``perturb_case`` perturbs GENROU and GENCLS machines only.
 
 Every factor lies in [1 - m, 1 + m] with m < 1, so every positive parameter stays positive.

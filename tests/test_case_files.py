@@ -131,8 +131,8 @@ def _dyr(tmp_path, text):
 def test_dyr_errors(tmp_path):
     good = "   39 'TGOV1'   1  0.05 0.5 0.11 0.0 2.1 7.0 0.0 /\n"
     assert read_dyr(_dyr(tmp_path, good))[0].params["R"] == 0.05
-    with pytest.raises(CaseFormatError, match=r"x.dyr:2: field 'MODEL': unsupported dynamic model 'ESST3A'"):
-        read_dyr(_dyr(tmp_path, good + "  31 'ESST3A' 1 1 2 3 /\n"))
+    with pytest.raises(CaseFormatError, match=r"x.dyr:2: field 'MODEL': unsupported dynamic model 'ESAC1A'"):
+        read_dyr(_dyr(tmp_path, good + "  31 'ESAC1A' 1 1 2 3 /\n"))
     with pytest.raises(CaseFormatError, match=r"x.dyr:1: TGOV1 record for bus 39 has 6 parameters, needs 7"):
         read_dyr(_dyr(tmp_path, "   39 'TGOV1'   1  0.05 0.5 0.11 0.0 2.1 7.0 /\n"))
     with pytest.raises(CaseFormatError, match=r"x.dyr:1: field 'T1': TGOV1 record: 'x' is not a number"):

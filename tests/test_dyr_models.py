@@ -1,4 +1,4 @@
-"""GENROU saturation, GENSAL, IEEEG1, SEXS and EXST1: ieee39 with some machines' DYR records replaced
+"""GENROU saturation, GENSAL, IEEEG1, SEXS, EXST1 and ESST3A: ieee39 with some machines' DYR records replaced
 by the model's, textbook parameters; the physics each model's equations promise."""
 
 import dataclasses
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from grid_models.case import DynamicRecord
-from grid_models.controllers import EXST1, SEXS
+from grid_models.controllers import ESST3A, EXST1, SEXS, fex
 from grid_models.dynamics import Fault, GridModel, Topology
 from grid_models.errors import CaseDataError
 from grid_models.io import load_case
@@ -20,6 +20,10 @@ GROUP = {"GENROU": "machine", "IEEET1": "exciter", "TGOV1": "governor"}
 SEXS_P = dict(TA_TB=0.1, TB=10.0, K=100.0, TE=0.1, EMIN=-5.0, EMAX=5.0)
 EXST1_P = dict(TR=0.02, VIMAX=0.2, VIMIN=-0.2, TC=1.0, TB=10.0, KA=200.0, TA=0.02, VRMAX=5.0, VRMIN=-4.0,
                KC=0.05, KF=0.0, TF=1.0)
+# IEEE Std 421.5's sample ST3A data, with a 20 ms regulator lag and transducer
+ST3A_P = dict(TR=0.02, VIMAX=0.2, VIMIN=-0.2, KM=7.93, TC=1.0, TB=10.0, KA=200.0, TA=0.02, VRMAX=10.0, VRMIN=-10.0,
+              KG=1.0, KP=6.15, KI=0.0, VBMAX=6.9, KC=0.2, XL=0.081, VGMAX=5.8, THETAP=20.0, TM=0.4, VMMAX=1.0,
+              VMMIN=0.0)
 # a reheat steam unit (Kundur's fractions 0.3 HP, 0.4 IP, 0.3 LP), 5 % droop
 G1_P = dict(JBUS=0, M=0, K=20.0, T1=0.1, T2=0.0, T3=0.25, UO=0.5, UC=-0.5, PMAX=3.0, PMIN=0.0, T4=0.3, K1=0.3,
             K2=0.0, T5=7.0, K3=0.4, K4=0.0, T6=0.6, K5=0.3, K6=0.0, T7=0.0, K7=0.0, K8=0.0)
@@ -185,16 +189,17 @@ def test_ieeeg1_cross_compound_is_refused():
 
 
 # ---- SEXS -------------------------------------------------------------------------------------------
-def _block_response(ctrl, vt, vref, t_end, dt=1e-4):
-    """Integrate one exciter block alone (RK4) at a constant terminal voltage; returns its Efd(t)."""
+def _block_response(ctrl, vt, vref, t_end, dt=1e-4, xad=2.0):
+    """Integrate one exciter block alone (RK4) at a constant terminal voltage and field current XadIfd,
+    from rest at Efd = 2; returns its Efd(t)."""
     names = [n for n, _ in ctrl.blocks()]
     sizes = [len(h) for _, h in ctrl.blocks()]
     pos = np.cumsum([0] + sizes)
     ctrl.sl = {n: slice(int(a), int(b)) for n, a, b in zip(names, pos[:-1], pos[1:])}
     idx = {n: np.arange(a, b) for n, a, b in zip(names, pos[:-1], pos[1:])}
     x = np.zeros((1, pos[-1]))
-    vref0 = ctrl.init(x[0], idx, np.full(ctrl.n, 2.0), np.full(ctrl.n, vt), np.full(ctrl.n, 2.0))
-    vt_b, xad = np.full((1, ctrl.n), vt), np.full((1, ctrl.n), 2.0)
+    vref0 = ctrl.init(x[0], idx, np.full(ctrl.n, 2.0), np.full(ctrl.n, vt), np.full(ctrl.n, xad))
+    vt_b, xad = np.full((1, ctrl.n), vt), np.full((1, ctrl.n), xad)
 
     def f(y):
         d = np.empty_like(y)
@@ -266,6 +271,85 @@ def test_exst1_ceiling_is_vt_vrmax_less_the_commutating_drop():
     ctrl = _one(EXST1, p)
     _, efd = _block_response(ctrl, 0.9, 0.15, 0.3)  # a step to VIMAX-limited error: VA heads to KA VIMAX
     assert efd[-1] == pytest.approx(0.9 * p["VRMAX"] - p["KC"] * 2.0, rel=1e-12)
+
+
+# ---- ESST3A -----------------------------------------------------------------------------------------
+def test_esst3a_rests_on_ieee39_with_potential_and_compound_sources():
+    for p in (ST3A_P, {**ST3A_P, "TA": 0.0, "TR": 0.0, "TB": 0.0, "KI": 0.5}):
+        m = GridModel(_with("ESST3A", "exciter", p, (31, 33, 36)))
+        assert len(m.idx["st3_vm"]) == 3 and len(m.idx["st3_vr"]) == (3 if p["TA"] > 0 else 0)
+        op, ctx = _assert_equilibrium(m)
+        c = m.controllers[0]
+        # at rest Efd = VB VM, VB = min(VE FEX(KC Efd / VE), VBMAX), VE from the terminal's V and I phasors
+        _, (vt, (e, *_)) = m.derivative(op.x0[None], ctx, return_aux=True)
+        o = c.owners
+        i_m = (e[0, o] - vt[0, o]) / (1j * m.Xpp[o])
+        ve = np.abs(c.kp_c * vt[0, o] + 1j * (c.KI + c.kp_c * c.XL) * i_m)
+        vb = np.minimum(ve * fex(c.KC * op.efd0[o] / ve), c.VBMAX)
+        vm0 = op.x0[m.idx["st3_vm"]]
+        np.testing.assert_allclose(vb * vm0, op.efd0[o], rtol=1e-12)
+        assert np.all((vm0 > p["VMMIN"]) & (vm0 < p["VMMAX"]))
+        res = simulate(m, [FAULT], duration=3.0)
+        assert res.stable[0] and res.finite[0]
+
+
+def test_esst3a_compound_source_and_rectifier_regulation():
+    c = _one(ESST3A, {**ST3A_P, "KP": 1.0, "THETAP": 0.0, "KI": 1.0, "XL": 0.0})
+    assert c.ve(np.array([1.0]), np.array([1.0]))[0] == pytest.approx(np.sqrt(2.0), rel=1e-14)  # |V + jI|
+    c = _one(ESST3A, {**ST3A_P, "KP": 1.0, "THETAP": 90.0, "KI": 0.0, "XL": 0.5})
+    # KP at 90 degrees: |j V + j (j 0.5) I| = |j - 0.5| at V = I = 1
+    assert c.ve(np.array([1.0 + 0j]), np.array([1.0 + 0j]))[0] == pytest.approx(np.sqrt(1.25), rel=1e-14)
+    # FEX, IEEE 421.5 Annex D, segment by segment
+    i_n = np.array([-0.1, 0.0, 0.2, 0.433, 0.5, 0.75, 0.9, 1.0, 1.3])
+    want = [1.0, 1.0, 1 - 0.577 * 0.2, 1 - 0.577 * 0.433, np.sqrt(0.75 - 0.25), 1.732 * 0.25, 1.732 * 0.1, 0.0, 0.0]
+    np.testing.assert_allclose(fex(i_n), want, rtol=1e-12, atol=1e-15)
+
+
+def test_esst3a_step_in_vref_gives_the_regulator_and_inner_loop_response():
+    """No transducer, no lead-lag, no commutating drop: VR = KA/(1 + sTA) on the step and the inner loop
+    KM/(1 + sTM) closed through KG Efd = KG VB VM is a lag of time constant TM/(1 + KM KG VB) and gain
+    KM/(1 + KM KG VB): Efd follows the two lags exactly."""
+    p = {**ST3A_P, "TR": 0.0, "TB": 0.0, "TC": 0.0, "KC": 0.0, "XL": 0.0, "THETAP": 0.0}
+    step = 1e-4
+    _, efd = _block_response(_one(ESST3A, p), 1.0, step, 0.3)
+    vb = p["KP"] * 1.0  # VE at Vt = 1, no current; below VBMAX
+    t1, t2 = p["TA"], p["TM"] / (1 + p["KM"] * p["KG"] * vb)
+    gain = vb * p["KM"] / (1 + p["KM"] * p["KG"] * vb) * p["KA"] * step
+    t = 1e-4 * np.arange(1, len(efd) + 1)
+    exact = gain * (1 - (t1 * np.exp(-t / t1) - t2 * np.exp(-t / t2)) / (t1 - t2))
+    np.testing.assert_allclose(efd - 2.0, exact, rtol=1e-6, atol=1e-10)
+    # with the feedback held at VGMAX the inner loop is open: Efd rises by VB KM KA step
+    q = {**p, "VGMAX": 1.0}
+    _, efd = _block_response(_one(ESST3A, q), 1.0, 1e-5, 8.0, dt=2e-3)
+    assert efd[-1] - 2.0 == pytest.approx(vb * q["KM"] * q["KA"] * 1e-5, rel=1e-4)
+
+
+def test_esst3a_ceiling_falls_with_the_field_current_through_fex():
+    """A large step drives VR to VRMAX and VM to VMMAX: Efd = VMMAX VE FEX(KC XadIfd / VE), lower the more
+    field current the rectifier commutates, and never above VMMAX VBMAX."""
+    p = {**ST3A_P, "TB": 0.0, "TC": 0.0, "THETAP": 0.0, "XL": 0.0}
+    ve = p["KP"] * 1.0
+    top = []
+    for xad in (2.0, 8.0, 20.0):
+        _, efd = _block_response(_one(ESST3A, p), 1.0, 0.15, 1.0, dt=5e-4, xad=xad)
+        i_n = p["KC"] * xad / ve
+        assert efd[-1] == pytest.approx(p["VMMAX"] * ve * fex(i_n), rel=1e-12)
+        top.append(efd[-1])
+    assert top[0] > top[1] > top[2]
+    q = {**p, "KP": 9.0}  # VE FEX above VBMAX: the ceiling is VMMAX VBMAX
+    _, efd = _block_response(_one(ESST3A, q), 1.0, 0.15, 1.0, dt=5e-4)
+    assert efd[-1] == pytest.approx(q["VMMAX"] * q["VBMAX"], rel=1e-12)
+
+
+def test_esst3a_bad_data_is_refused():
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: ESST3A of G\d+: TM = 0"):
+        GridModel(_with("ESST3A", "exciter", {**ST3A_P, "TM": 0.0}, (31,)))
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: ESST3A of G\d+: KP = KI = 0"):
+        GridModel(_with("ESST3A", "exciter", {**ST3A_P, "KP": 0.0}, (31,)))
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: ESST3A of G\d+: initial inner loop output"):
+        GridModel(_with("ESST3A", "exciter", {**ST3A_P, "VMMAX": 0.2}, (31,))).operating_point()
+    with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: ESST3A of G\d+: the rectifier delivers no"):
+        GridModel(_with("ESST3A", "exciter", {**ST3A_P, "KC": 5.0}, (31,))).operating_point()
 
 
 @pytest.mark.skipif(shutil.which("andes") is None, reason="ANDES is not installed (pip install 'dsebench[andes]')")
