@@ -264,8 +264,8 @@ class GridProcess:
         f = self.rhs(pert, ctx)
         f0 = f[-1]
         A = (self._wrap_lag_rates(f[:n] - f0) / eps[:, None]).T
-        for block, lo, hi in (("vr", self.m.VRMIN, self.m.VRMAX), ("p1", self.m.VMIN, self.m.VMAX)):
-            idx = np.arange(n)[self.m.sl[block]]
+        held_rows = []
+        for idx, lo, hi in self.m.limited_states():  # every model's non-windup states
             near_lo, near_hi = y[idx] <= lo + eps[idx], y[idx] >= hi - eps[idx]
             # a non-windup state at (or within eps of) a limit with its derivative pointing out is held
             # there: its row is 0, not the jump of the gate across the limit divided by eps
@@ -277,7 +277,9 @@ class GridProcess:
                 yj = y.copy()
                 yj[j] -= eps[j]
                 A[:, j] = self._wrap_lag_rates(f0 - self.rhs(yj[None], ctx)[0]) / eps[j]
-            A[idx[held], :] = 0.0
+            held_rows.append(idx[held])
+        for rows in held_rows:  # after every inward column, so that no column refills a held row
+            A[rows, :] = 0.0
         return A
 
     def _wrap_lag_rates(self, d):

@@ -3,7 +3,8 @@
 Each class holds the devices of one DYR model (one index set, its own state blocks, named
 ``<model>_<state>``) and gives the model four things: its state blocks, its equilibrium from the
 machine's initial field voltage or mechanical power, its derivative (writing into ``dx`` and
-returning Efd or Pm of its machines), and the clamp of its non-windup states. The equations and
+returning Efd or Pm of its machines), and its non-windup limited states (``limited``, which
+``clamp`` and the Kalman filters' Jacobian use). The equations and
 their sources are in ``docs/simulator.md``.
 
 - :class:`SEXS`: PSS/E's simplified excitation system (lead-lag, then a non-windup K/(1 + sTE)).
@@ -62,6 +63,16 @@ class Controller:
         """(block name, positions among these devices that have the state), in layout order."""
         raise NotImplementedError
 
+    def limited(self) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """(block name, lower limits, upper limits) of each non-windup limited block (none by default)."""
+        return []
+
+    def clamp(self, x):
+        """Hold the non-windup states inside their limits (in place)."""
+        for name, lo, hi in self.limited():
+            v = x[:, self.sl[name]]
+            np.clip(v, lo, hi, out=v)
+
     def _bad_init(self, mask, what, values, lo, hi):
         for k in np.flatnonzero(mask):
             raise CaseDataError(f"{self.recs[k].source}: {self.model} of {self.names[k]}: initial {what} "
@@ -105,9 +116,8 @@ class SEXS(Controller):
         dx[:, self.sl["sexs_efd"]] = _hold_at_limits(d, efd, self.EMIN, self.EMAX)
         return np.clip(efd, self.EMIN, self.EMAX)
 
-    def clamp(self, x):
-        v = x[:, self.sl["sexs_efd"]]
-        np.clip(v, self.EMIN, self.EMAX, out=v)
+    def limited(self):
+        return [("sexs_efd", self.EMIN, self.EMAX)]
 
 
 class EXST1(Controller):
@@ -168,8 +178,8 @@ class EXST1(Controller):
         dx[:, sl["st1_xf"]] = (kf_tf * efd - xf) / self.TF
         return efd
 
-    def clamp(self, x):
-        pass  # no non-windup state: the limit acts on the output
+    def limited(self):
+        return []  # no non-windup state: the limit acts on the output
 
 
 def fex(i_n):
@@ -281,11 +291,8 @@ class ESST3A(Controller):
         dx[:, sl["st3_vm"]] = _hold_at_limits(d, vm, self.VMMIN, self.VMMAX)
         return efd
 
-    def clamp(self, x):
-        v = x[:, self.sl["st3_vr"]]
-        np.clip(v, self.VRMIN[self.ta], self.VRMAX[self.ta], out=v)
-        v = x[:, self.sl["st3_vm"]]
-        np.clip(v, self.VMMIN, self.VMMAX, out=v)
+    def limited(self):
+        return [("st3_vr", self.VRMIN[self.ta], self.VRMAX[self.ta]), ("st3_vm", self.VMMIN, self.VMMAX)]
 
 
 # ---- governors -------------------------------------------------------------------------------------
@@ -354,9 +361,8 @@ class IEEEG1(Controller):
             pm = pm + self.k_hp[s] * u
         return pm
 
-    def clamp(self, x):
-        v = x[:, self.sl["g1_gv"]]
-        np.clip(v, self.PMIN, self.PMAX, out=v)
+    def limited(self):
+        return [("g1_gv", self.PMIN, self.PMAX)]
 
 
 #: DYR model name -> class, in the order their blocks follow IEEET1's and TGOV1's in the state vector

@@ -388,6 +388,11 @@ class GridModel:
         self._has_sat = bool(np.any(self.sat_b > 0))
         self.state_names, self.state_units, self.state_kinds, self.state_owners = names, units, kinds, owners
         self._state_of = {(k, o): j for j, (k, o) in enumerate(zip(kinds, owners))}
+        # the non-windup limited blocks (name, lo, hi), in this order: see limited_states
+        lim = [("vr", self.VRMIN, self.VRMAX), ("p1", self.VMIN, self.VMAX)]
+        lim += [t for c in self.controllers for t in c.limited()]
+        self._limited = [(name, np.asarray(lo, float), np.asarray(hi, float)) for name, lo, hi in lim
+                         if len(self.idx[name])]
         self._net_cache: dict = {}
         self._op_cache: dict = {}
 
@@ -790,16 +795,18 @@ class GridModel:
         where that machine has no such state (a classical machine's fluxes)."""
         return self._state_of.get((kind, self.gen_names[gen]))
 
+    def limited_states(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Every non-windup limited state block of every model, as (state indices, lower limits, upper
+        limits), one entry per non-empty block: IEEET1/IEEEX1's ``vr``, TGOV1's ``p1``, then the
+        controllers' (SEXS ``sexs_efd``, ESST3A ``st3_vr`` and ``st3_vm``, IEEEG1 ``g1_gv``; EXST1 limits
+        its output, not a state). A state at a limit with its derivative pointing out is held there."""
+        return [(self.idx[name], lo, hi) for name, lo, hi in self._limited]
+
     def clamp(self, x):
         """Hold the non-windup limited states inside their limits (in place); returns x."""
-        if self.n_exc:
-            v = x[:, self.sl["vr"]]
-            np.clip(v, self.VRMIN, self.VRMAX, out=v)
-        if self.n_gov:
-            v = x[:, self.sl["p1"]]
-            np.clip(v, self.VMIN, self.VMAX, out=v)
-        for c in self.controllers:
-            c.clamp(x)
+        for name, lo, hi in self._limited:
+            v = x[:, self.sl[name]]  # the blocks are contiguous: a view
+            np.clip(v, lo, hi, out=v)
         return x
 
     def bus_angle_rate(self, x, dx, ctx: Context, emf=None):

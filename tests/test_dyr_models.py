@@ -13,7 +13,7 @@ from grid_models.dynamics import Fault, GridModel, Topology
 from grid_models.errors import CaseDataError
 from grid_models.io import load_case
 from grid_models.simulate import Scenario, simulate, variable_table
-from estimators.kalman import P0_BASE, Q_BASE
+from estimators.kalman import P0_BASE, Q_BASE, GridProcess
 
 FAULT = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.3, t_clear=0.4)
 GROUP = {"GENROU": "machine", "IEEET1": "exciter", "TGOV1": "governor"}
@@ -350,6 +350,71 @@ def test_esst3a_bad_data_is_refused():
         GridModel(_with("ESST3A", "exciter", {**ST3A_P, "VMMAX": 0.2}, (31,))).operating_point()
     with pytest.raises(CaseDataError, match=r"ieee39\.dyr:\d+: ESST3A of G\d+: the rectifier delivers no"):
         GridModel(_with("ESST3A", "exciter", {**ST3A_P, "KC": 5.0}, (31,))).operating_point()
+
+
+# ---- the non-windup states in clamp and in the Kalman filters' Jacobian -------------------------------
+def _limited_case():
+    case = _with("SEXS", "exciter", SEXS_P, (30,))
+    case = dataclasses.replace(case, dynamics=[
+        DynamicRecord("ESST3A", r.bus, r.id, dict(ST3A_P), r.source) if r.model == "IEEET1" and r.bus == 31 else
+        DynamicRecord("IEEEG1", r.bus, r.id, dict(G1_P), r.source) if r.model == "TGOV1" and r.bus in (32, 33) else r
+        for r in case.dynamics])
+    return GridModel(case)
+
+
+def test_limited_states_lists_every_non_windup_state_and_clamp_holds_them():
+    m = _limited_case()
+    blocks = [m.state_kinds[idx[0]] for idx, _, _ in m.limited_states()]
+    assert blocks == ["vr", "p1", "sexs_efd", "st3_vr", "st3_vm", "g1_gv"]
+    plain = GridModel(load_case("ieee39"))
+    assert [idx.tolist() for idx, _, _ in plain.limited_states()] == [plain.idx["vr"].tolist(), plain.idx["p1"].tolist()]
+    x = m.operating_point().x0[None].copy()
+    for idx, lo, hi in m.limited_states():
+        x[0, idx] = hi + 1.0
+    m.clamp(x)
+    for idx, lo, hi in m.limited_states():
+        np.testing.assert_array_equal(x[0, idx], hi)
+
+
+@pytest.mark.parametrize("block", ["sexs_efd", "g1_gv", "st3_vm"])
+def test_a_controller_state_held_at_its_limit_has_a_zero_jacobian_row(block):
+    """SEXS's Efd at EMAX, IEEEG1's valve at PMIN and ESST3A's VM at VMMAX, each a few 1e-9 inside its limit
+    and pushed out: the filter's Jacobian row is 0 (held), not the gate's jump over eps; pushed in, it is
+    the one-sided slope from inside."""
+    m = _limited_case()
+    proc = GridProcess(m, (16, 39), 0.02, 2, 0.05)
+    ctx = proc.ctx_after(0.0)
+    lim = {m.state_kinds[idx[0]]: (idx, lo, hi) for idx, lo, hi in m.limited_states()}
+    idx, lo, hi = lim[block]
+    j = idx[0]
+    for out in (True, False):
+        y = proc.y0()
+        if block == "g1_gv":  # the valve at PMIN; a large speed rise closes it further, a small one lets it open
+            y[j] = lo[0] + 3e-9
+            g1 = m.controllers[-1]
+            # K dw = 4 above any P0 (closing), or 0.1 below this valve's P0 (opening at 0.4 p.u./s < UO)
+            dw = 0.2 if out else (ctx.p0[0, g1.ref.start] - 0.1) / G1_P["K"]
+            y[m.idx["omega"][g1.owners[0]]] = 1.0 + dw
+            y[m.idx["g1_ll"][0]] = dw  # the speed lag's state (T2 = 0: y = K x)
+        else:  # at the upper limit; the state feeding it, far up, pushes it out, far down pulls it in
+            y[j] = hi[0] - 3e-9
+            up = {"sexs_efd": "sexs_ll", "st3_vm": "st3_vr"}[block]
+            y[m.idx[up][0]] += 0.1 if out else -0.1
+            if block == "st3_vm":  # VR to a limit: KM (VR - VG) far from VM either way
+                y[m.idx[up][0]] = ST3A_P["VRMAX"] if out else ST3A_P["VRMIN"]
+        f0 = proc.rhs(y[None], ctx)[0]
+        A = proc.jacobian_rhs(y, ctx)
+        if out:
+            assert (f0[j] < 0) if block == "g1_gv" else (f0[j] > 0)
+            assert not A[j].any()
+        else:
+            assert (f0[j] > 0) if block == "g1_gv" else (f0[j] < 0)
+            sign = 1.0 if block == "g1_gv" else -1.0  # differenced into the interior
+            yj = y.copy()
+            yj[j] += sign * 1e-4
+            slope = (proc.rhs(yj[None], ctx)[0] - f0) / (sign * 1e-4)
+            np.testing.assert_allclose(A[:, j], slope, atol=1e-3 * np.abs(slope).max())
+            assert A[j].any()
 
 
 @pytest.mark.skipif(shutil.which("andes") is None, reason="ANDES is not installed (pip install 'dsebench[andes]')")
