@@ -44,7 +44,10 @@ How its output is mapped (:func:`map_output`), per variable of :func:`grid_model
   ``psi1d = e2d``, ``psi1q = e1d`` (E'd), ``psi2q = -e2q`` (ANDES's q-axis damper state is
   dsebench's with the opposite sign: both satisfy T''q0 d/dt = -psi - E'd -/+ (X'q - Xl) Iq).
   A machine model without these states leaves its fluxes unmapped: NaN, listed in the
-  manifest's ``unmapped``, and left out of the score (never invented).
+  manifest's ``unmapped``, and left out of the score (never invented). ANDES converts a GENSAL to
+  a GENROU (with X'q = Xq, the same q axis); its fluxes map as a GENROU's, except ``e1d``, which
+  has no counterpart: a dsebench GENSAL has no ``psi1q``, and a variable the machine does not have
+  in :func:`~grid_models.simulate.variable_table` is skipped.
 
 Frames: ANDES steps onto every event time and stores the state there before the event (the left
 limit, dsebench's convention for a sample at an event), then steps on from the event; its
@@ -407,6 +410,10 @@ def map_output(case: GridCase, andes_case: dict, t, data, names, scenario: Scena
         if mdl == "GENROU":
             wanted.update(GENROU_FLUXES)
         for var, (state, sign) in wanted.items():
+            if f"{var}_{g.name}" not in index:
+                # a variable this machine does not have in dsebench (ANDES turns a GENSAL into a GENROU,
+                # whose e1d has no counterpart: GENSAL has no psi1q): nothing to map
+                continue
             c = _column(names, state, mdl, idx)
             if c is None:
                 raise AndesError(f"ANDES's output has no {state} of {mdl} {idx} (generator {g.name})")

@@ -146,6 +146,42 @@ def test_output_columns_are_found_by_andes_names(tmp_path):
     np.testing.assert_array_equal(t, [0.0, 0.1])
 
 
+def test_a_gensal_that_andes_turned_into_a_genrou_maps_without_psi1q():
+    """ANDES converts GENSAL to GENROU: its output has e1d for that machine, which a dsebench GENSAL does not
+    have (no psi1q). A synthetic ANDES output (every column a constant of its own) maps every variable
+    dsebench has, and skips the one it does not."""
+    import dataclasses
+
+    from grid_models.case import DynamicRecord
+
+    case = load_case("ieee39")
+    keys = ("Tdo_p", "Tdo_pp", "Tqo_pp", "H", "D", "Xd", "Xq", "Xd_p", "Xd_pp", "Xl", "S1", "S12")
+    case = dataclasses.replace(case, dynamics=[
+        DynamicRecord("GENSAL", r.bus, r.id, {k: r.params[k] for k in keys}, r.source)
+        if r.model == "GENROU" and r.bus in (30, 35) else r for r in case.dynamics])
+    model = GridModel(case)
+    gens = model.gens
+    andes_case = {"GENROU": [{"bus": g.bus, "idx": f"GENROU_{k + 1}"} for k, g in enumerate(gens)]}
+    labels = [f"{v} Bus {b.number}" for b in case.buses for v in ("v", "a")]
+    labels += [f"{s} GENROU {k + 1}" for k in range(len(gens)) for s in ("omega", "delta", "e1q", "e2d", "e1d", "e2q")]
+    names = {lab: j + 1 for j, lab in enumerate(labels)}  # column 0 is the time
+    t = np.linspace(0.0, 1.0, 101)
+    value = 1.0 + 0.001 * np.arange(len(labels) + 1)
+    data = np.tile(value, (len(t), 1))
+    data[:, 0] = t
+    X, unmapped = aw.map_output(case, andes_case, t, data, names, Scenario(), SIM, n_frames=51)
+    assert not unmapped and np.isfinite(X).all()
+    table = [r["name"] for r in variable_table(model)]
+    for k, g in enumerate(gens):
+        sal = model.machine_models[k] == "GENSAL"
+        assert (f"psi1q_{g.name}" in table) != sal
+        col = {s: value[names[f"{s} GENROU {k + 1}"]] for s in ("e1q", "e2d", "e1d", "e2q")}
+        np.testing.assert_allclose(X[:, table.index(f"psifd_{g.name}")], col["e1q"], rtol=1e-6)
+        np.testing.assert_allclose(X[:, table.index(f"psi2q_{g.name}")], -col["e2q"], rtol=1e-6)
+        if not sal:
+            np.testing.assert_allclose(X[:, table.index(f"psi1q_{g.name}")], col["e1d"], rtol=1e-6)
+
+
 def test_without_andes_the_world_says_how_to_install_it(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DSEBENCH_ANDES", str(tmp_path / "no-andes-here"))
     with pytest.raises(aw.AndesMissing, match=r"pip install 'dsebench\[andes\]'"):
