@@ -1,5 +1,5 @@
 """The dynamic model of a case: GENROU, GENSAL and GENCLS machines, IEEET1/IEEEX1 exciters (and SEXS,
-EXST1 in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
+EXST1, ESST3A in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
 constant-impedance (or ZIP) loads and an algebraic network, as batched numpy functions.
 
 This is the public model interface the simulator and the Kalman filters share.
@@ -23,9 +23,10 @@ block          meaning                                                 per
 ``vm``         voltage transducer output (only where TR > 0)           exciter
 ``p1``         governor valve position                                 governor
 ``x2``         reheater lag state                                      governor
-``sexs_*``,    SEXS, EXST1 and IEEEG1 states, one block set per model
-``st1_*``,     (:mod:`grid_models.controllers`), after the blocks
-``g1_*``       above
+``sexs_*``,    SEXS, EXST1, ESST3A and IEEEG1 states, one block set per
+``st1_*``,     model (:mod:`grid_models.controllers`), after the blocks
+``st3_*``,     above
+``g1_*``
 =============  =====================================================  ========
 
 GENSAL machines have psifd, psi1d and psi2q (= psi''q) but no psi1q; GENCLS machines none of the four.
@@ -188,7 +189,7 @@ class GridModel:
     ----------
     case : GridCase
         Every in-service generator needs a machine record (GENROU, GENSAL or GENCLS); an exciter
-        (IEEET1, IEEEX1, SEXS, EXST1) and a governor (TGOV1, IEEEG1) are optional (without them field
+        (IEEET1, IEEEX1, SEXS, EXST1, ESST3A) and a governor (TGOV1, IEEEG1) are optional (without them field
         voltage / mechanical power stay constant). Any other model is refused, naming its DYR line.
     load_model : ``"impedance"``, a (z, i, p) tuple of fractions summing to 1 (ZIP), or an
         (n_bus, 3) array of such fractions, one row per bus in the order of ``case.buses``
@@ -333,7 +334,7 @@ class GridModel:
         self.n_gov = len(gp)
         self.R, self.T1, self.VMAX, self.VMIN = _col(gp, "R"), _col(gp, "T1"), _col(gp, "VMAX"), _col(gp, "VMIN")
         self.T2, self.T3, self.Dt = _col(gp, "T2"), _col(gp, "T3"), _col(gp, "Dt")
-        # SEXS, EXST1, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
+        # SEXS, EXST1, ESST3A, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
         self.controllers = [CONTROLLERS[name]([k for k, _ in devs], [r for _, r in devs],
                                               [self.gen_names[k] for k, _ in devs])
                             for name, devs in ctrl.items() if devs]
@@ -387,6 +388,11 @@ class GridModel:
         self._has_sat = bool(np.any(self.sat_b > 0))
         self.state_names, self.state_units, self.state_kinds, self.state_owners = names, units, kinds, owners
         self._state_of = {(k, o): j for j, (k, o) in enumerate(zip(kinds, owners))}
+        # the non-windup limited blocks (name, lo, hi), in this order: see limited_states
+        lim = [("vr", self.VRMIN, self.VRMAX), ("p1", self.VMIN, self.VMAX)]
+        lim += [t for c in self.controllers for t in c.limited()]
+        self._limited = [(name, np.asarray(lo, float), np.asarray(hi, float)) for name, lo, hi in lim
+                         if len(self.idx[name])]
         self._net_cache: dict = {}
         self._op_cache: dict = {}
 
@@ -532,7 +538,8 @@ class GridModel:
         for c in self.controllers:  # at rest XadIfd = Efd
             o = c.owners
             if c.group == "exciter":
-                vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o]))
+                ph = {"vt_c": vt[o], "it_c": i_m[o]} if c.needs_phasors else {}
+                vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o], **ph))
             else:
                 p0s.append(c.init(x0, self.idx, te[o]))
         vref, p0 = (np.concatenate(v) if len(v) > 1 else v[0] for v in (vrefs, p0s))
@@ -721,8 +728,9 @@ class GridModel:
                 if c.needs_ifd and xad is None:
                     f = self._f
                     xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
+                ph = {"vt_c": vt[:, c.owners], "it_c": i_m[:, c.owners]} if c.needs_phasors else {}
                 efd[:, c.owners] = c.derivative(x, dx, ctx.vref[..., c.ref], vabs_all[:, c.owners],
-                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None)
+                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None, **ph)
         if self.n_gov:
             p1, x2 = x[:, i["p1"]], x[:, i["x2"]]
             dw = (omega if self._gov_all else omega[:, self.gov_gen]) - 1.0
@@ -787,16 +795,18 @@ class GridModel:
         where that machine has no such state (a classical machine's fluxes)."""
         return self._state_of.get((kind, self.gen_names[gen]))
 
+    def limited_states(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Every non-windup limited state block of every model, as (state indices, lower limits, upper
+        limits), one entry per non-empty block: IEEET1/IEEEX1's ``vr``, TGOV1's ``p1``, then the
+        controllers' (SEXS ``sexs_efd``, ESST3A ``st3_vr`` and ``st3_vm``, IEEEG1 ``g1_gv``; EXST1 limits
+        its output, not a state). A state at a limit with its derivative pointing out is held there."""
+        return [(self.idx[name], lo, hi) for name, lo, hi in self._limited]
+
     def clamp(self, x):
         """Hold the non-windup limited states inside their limits (in place); returns x."""
-        if self.n_exc:
-            v = x[:, self.sl["vr"]]
-            np.clip(v, self.VRMIN, self.VRMAX, out=v)
-        if self.n_gov:
-            v = x[:, self.sl["p1"]]
-            np.clip(v, self.VMIN, self.VMAX, out=v)
-        for c in self.controllers:
-            c.clamp(x)
+        for name, lo, hi in self._limited:
+            v = x[:, self.sl[name]]  # the blocks are contiguous: a view
+            np.clip(v, lo, hi, out=v)
         return x
 
     def bus_angle_rate(self, x, dx, ctx: Context, emf=None):
