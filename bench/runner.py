@@ -297,7 +297,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
                    problem.dt)
     fails = est.failures()
     diverged = sum(1 for f in fails if f.get("kind") == "diverged")
-    p50, p99 = _latency(est, test, int(evaluation.get("latency_steps", 100)))
+    p50, p99 = step_latency(est, test, int(evaluation.get("latency_steps", 100)))
     samples = out_dir / "samples"
     samples.mkdir(parents=True, exist_ok=True)
     key = cell.key(ds.manifest["content_hash"], code_version(), evaluation)
@@ -326,7 +326,7 @@ def _mapped(world, variables) -> list[int]:
     return [j for j, v in enumerate(variables) if v not in gone]
 
 
-def _latency(est, test, steps):
+def step_latency(est, test, steps):
     """p50/p99 of one streaming step (ms), on the first test scenario."""
     if steps <= 0:
         return np.nan, np.nan

@@ -156,22 +156,8 @@ def test_ieeex1_lead_lag_rests_at_the_operating_point_and_shapes_the_response():
 
 
 # ---- the NPCC 48-machine system, from the ANDES package's files where they are installed ------------
-def _npcc_files():
-    import importlib.util
-    from pathlib import Path
-
-    spec = importlib.util.find_spec("andes")  # locates the package's data files; imports nothing
-    if spec is None or not spec.submodule_search_locations:
-        pytest.skip("ANDES's case files are not installed (pip install 'dsebench[andes]')")
-    d = Path(list(spec.submodule_search_locations)[0]) / "cases" / "npcc"
-    if not (d / "npcc.raw").exists():
-        pytest.skip(f"{d / 'npcc.raw'} not found")
-    return d / "npcc.raw", d / "npcc_full.dyr"
-
-
-def test_npcc_48_machines_simulate_from_their_equilibrium():
-    raw, dyr = _npcc_files()
-    case = load_case(raw, dyr=dyr)
+def test_npcc_48_machines_simulate_from_their_equilibrium(andes_case):
+    case = load_case(andes_case("npcc/npcc.raw"), dyr=andes_case("npcc/npcc_full.dyr"))
     model = GridModel(case)
     assert (model.n_gen, len(model.rou), len(model.cls), model.n_exc, model.n_gov) == (48, 27, 21, 24, 29)
     assert model.n_states == 334 and len(variable_table(model)) == 140 * 3 + 27 * 6 + 21 * 2

@@ -1,6 +1,5 @@
 """The built-in npcc case: found where its (GPL-3, not shipped) files are, its layouts, preset and suite."""
 
-import importlib.util
 import shutil
 
 import numpy as np
@@ -12,26 +11,13 @@ from grid_models.io import loader
 from grid_models.io.loader import BUILTIN_CASES, external_case_dir, load_case, resolve_case
 
 
-def _andes_npcc_dir():
-    spec = importlib.util.find_spec("andes")  # locates the package's data files; imports nothing
-    if spec is None or not spec.submodule_search_locations:
-        pytest.skip("ANDES's case files are not installed (pip install 'dsebench[andes]')")
-    from pathlib import Path
-
-    d = Path(list(spec.submodule_search_locations)[0]) / "cases" / "npcc"
-    if not (d / "npcc.raw").exists():
-        pytest.skip(f"{d / 'npcc.raw'} not found")
-    return d
-
-
 @pytest.fixture
-def npcc_dir(tmp_path, monkeypatch):
+def npcc_dir(tmp_path, monkeypatch, andes_case):
     """A user's directory of the npcc files, named by $DSEBENCH_NPCC_DIR."""
-    src = _andes_npcc_dir()
     d = tmp_path / "npcc_files"
     d.mkdir()
     for f in ("npcc.raw", "npcc_full.dyr"):
-        shutil.copy(src / f, d / f)
+        shutil.copy(andes_case(f"npcc/{f}"), d / f)
     monkeypatch.setenv("DSEBENCH_NPCC_DIR", str(d))
     return d
 

@@ -152,25 +152,10 @@ def test_a_section_dsebench_cannot_model_is_named_in_every_revision(tmp_path):
         read_raw(p)
 
 
-def _andes_case(name):
-    try:
-        import importlib.util
-
-        spec = importlib.util.find_spec("andes")  # the package's data files, read as files: nothing is imported
-    except (ImportError, ValueError):
-        spec = None
-    if spec is None or not spec.submodule_search_locations:
-        pytest.skip("ANDES's case files are not installed (pip install 'dsebench[andes]')")
-    path = Path(list(spec.submodule_search_locations)[0]) / "cases" / name
-    if not path.exists():
-        pytest.skip(f"{path} not found")
-    return path
-
-
 @pytest.mark.parametrize("name, buses, gens", [("npcc/npcc.raw", 140, 48), ("wecc/wecc.raw", 179, 29),
                                                ("wscc9/wscc9.raw", 9, 3)])
-def test_public_v32_and_v33_cases_solve_to_their_published_solution(name, buses, gens):
-    case = read_raw(_andes_case(name)).validate()
+def test_public_v32_and_v33_cases_solve_to_their_published_solution(name, buses, gens, andes_case):
+    case = read_raw(andes_case(name)).validate()
     assert (len(case.buses), len(case.generators)) == (buses, gens)
     res = run_powerflow(case)
     vm = np.array([b.vm_pu for b in case.buses])

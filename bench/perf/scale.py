@@ -135,20 +135,10 @@ def _estimator(name, epochs):
     return make_estimator(name)
 
 
-def _steps(est, test, frames):
-    z = test.Z[0]
-    state = est.init_state(test.events[0])
-    times = []
-    for t in range(min(frames + 1, len(z))):
-        t0 = time.perf_counter()
-        state, _ = est.step(state, z[t])
-        times.append(time.perf_counter() - t0)
-    times = np.array(times[1:]) * 1e3
-    return float(np.percentile(times, 50)), float(np.percentile(times, 99))
-
-
 def measure(case_name, args):
     import torch
+
+    from bench.runner import step_latency
 
     torch.set_num_threads(1)
     out = {}
@@ -174,7 +164,7 @@ def measure(case_name, args):
                 t0 = time.perf_counter()
                 est.fit(problem, data["train"], data["val"], seed=0)
                 fit = time.perf_counter() - t0
-                p50, p99 = _steps(est, data["test"], args.frames)
+                p50, p99 = step_latency(est, data["test"], args.frames)
                 tag = f"{name} {layout} ({len(problem.layout)} PMUs)"
                 out[f"{tag}: fit [s]"] = fit
                 out[f"{tag}: step p50 [ms]"] = p50
