@@ -441,3 +441,50 @@ def test_saturated_genrou_and_ieeeg1_swing_as_andes_swings_them(tmp_path):
         j = names.index(f"omega_{g}")
         dw_a, dw_d = X[:, j] - 1, own[:, j] - 1
         assert np.linalg.norm(dw_a - dw_d) / np.linalg.norm(dw_d) < 0.15
+
+
+# ---- the Kalman filters on a case with every model --------------------------------------------------
+def _every_model_case():
+    """ieee39 with one machine of every other kind: GENSAL (bus 32), saturated GENROU (33), GENCLS (38,
+    its exciter dropped), and the exciters SEXS (34), EXST1 (35), ESST3A (36), the governor IEEEG1 (37)."""
+    case = load_case("ieee39")
+    keys = ("Tdo_p", "Tdo_pp", "Tqo_pp", "H", "D", "Xd", "Xq", "Xd_p", "Xd_pp", "Xl")
+    swap = {("machine", 32): lambda r: DynamicRecord("GENSAL", r.bus, r.id, {**{k: r.params[k] for k in keys},
+                                                                              "S1": 0.0, "S12": 0.0}, r.source),
+            ("machine", 33): lambda r: dataclasses.replace(r, params={**r.params, "S1": 0.1, "S12": 0.4}),
+            ("machine", 38): lambda r: DynamicRecord("GENCLS", r.bus, r.id, {"H": r.params["H"], "D": 2.0}, r.source),
+            ("exciter", 38): lambda r: None,
+            ("exciter", 34): lambda r: DynamicRecord("SEXS", r.bus, r.id, dict(SEXS_P), r.source),
+            ("exciter", 35): lambda r: DynamicRecord("EXST1", r.bus, r.id, dict(EXST1_P), r.source),
+            ("exciter", 36): lambda r: DynamicRecord("ESST3A", r.bus, r.id, dict(ST3A_P), r.source),
+            ("governor", 37): lambda r: DynamicRecord("IEEEG1", r.bus, r.id, dict(G1_P), r.source)}
+    dyn = [swap.get((GROUP.get(r.model), r.bus), lambda r: r)(r) for r in case.dynamics]
+    gens = [dataclasses.replace(g, zsource_x_pu=0.3) if g.bus == 38 else g for g in case.generators]
+    return dataclasses.replace(case, generators=gens, dynamics=[r for r in dyn if r is not None])
+
+
+@pytest.mark.parametrize("cls_name", ["EKF", "UKF"])
+def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
+    """39 PMUs, the exact model, the fault told: the filters see the new models' states as well as
+    IEEET1's and TGOV1's (l2,rel of the whole state, as the ieee39 test asks)."""
+    from bench.metrics import summary
+    from estimators.base import Problem
+    from estimators.events import EventInfo
+    from estimators.kalman import EKF, UKF
+    from grid_models.pmu import PMUModel, channel_names, measure
+
+    model = GridModel(_every_model_case())
+    assert set(model.machine_models) == {"GENROU", "GENSAL", "GENCLS"}
+    _assert_equilibrium(model)
+    res = simulate(model, [FAULT], duration=2.0)
+    vt = variable_table(model)
+    names = [v["name"] for v in vt]
+    layout = tuple(b.number for b in model.case.buses)
+    Z, _ = measure(res.full_state(), names, layout, PMUModel(alpha=0.01), seed=1)
+    problem = Problem(layout, tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
+                      noise_alpha=0.01, grid=model)
+    est = {"EKF": EKF, "UKF": UKF}[cls_name]().fit(problem)
+    X_hat = est.estimate(Z[0], EventInfo.from_scenario(FAULT, "oracle"))
+    s = summary(res.full_state()[:1], X_hat[None], names, [v["kind"] for v in vt])
+    assert s["coverage"] == 1.0 and not est.failures()
+    assert s["l2rel"] < 0.3, s
