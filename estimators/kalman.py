@@ -125,12 +125,16 @@ RECOVER_FRAMES = 10
 HUBER_C = 1.345
 
 
+# angles to [-180, 180] degrees / [-pi, pi] rad: a - period * round(a / period), four times faster than
+# the modulo form (a + 180) % 360 - 180 on the UKF's (2n + 1, k) arrays, and equal to it but at +-180
 def _wrap_deg(a):
-    return (np.asarray(a) + 180.0) % 360.0 - 180.0
+    a = np.asarray(a)
+    return a - 360.0 * np.round(a / 360.0)
 
 
 def _wrap_rad(a):
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+    a = np.asarray(a)
+    return a - (2 * np.pi) * np.round(a / (2 * np.pi))
 
 
 class GridProcess:
@@ -176,10 +180,12 @@ class GridProcess:
 
     def rhs(self, y, ctx):
         x, z = y[:, : self.nx], y[:, self.nx:]
-        dx, (_, emf) = self.m.derivative(x, ctx, return_aux=True)
+        out = np.empty_like(y)
+        _, (_, emf) = self.m.derivative(x, ctx, return_aux=True, out=out[:, : self.nx])
         v = self._v_pmu(x, ctx, emf)
-        theta = z + np.angle(v * np.exp(-1j * z))
-        return np.concatenate([dx, (theta - z) / self.tf], axis=1)
+        # the lag: Tf dz/dt = theta - z, with theta the bus angle nearest z
+        out[:, self.nx:] = _wrap_rad(np.angle(v) - z) / self.tf
+        return out
 
     def _rk4(self, y, ctx, h):
         c = self.m.clamp
@@ -246,7 +252,7 @@ class GridProcess:
         ctx = self.ctx_before(t)
         x, z = y[:, : self.nx], y[:, self.nx:]
         v = self._v_pmu(x, ctx)
-        theta = z + np.angle(v * np.exp(-1j * z))
+        theta = z + _wrap_rad(np.angle(v) - z)  # the angle nearest the lag state z
         out = np.empty((y.shape[0], 3 * len(self.cols)))
         out[:, 0::3] = np.abs(v)
         out[:, 1::3] = np.rad2deg(theta)

@@ -673,11 +673,12 @@ class GridModel:
                 break
         return v
 
-    def derivative(self, x, ctx: Context, return_aux: bool = False):
+    def derivative(self, x, ctx: Context, return_aux: bool = False, out=None):
         """State derivative dx/dt (B, n_states) at states x (B, n_states); time in seconds.
 
         With ``return_aux`` also returns (V_terminal (B, n_gen) complex, (E''_net, psi''d, psi''q, rot))
-        for callers that need the algebraic solution consistent with this evaluation.
+        for callers that need the algebraic solution consistent with this evaluation. ``out``: a
+        (B, n_states) array (or view) to write dx/dt into, as the Kalman filters' augmented state does.
         """
         i = self.sl
         emf = self.emf(x, ctx)
@@ -693,7 +694,7 @@ class GridModel:
 
         omega = x[:, i["omega"]]
         eqp, psikd, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi2q"]]
-        dx = np.empty_like(x)
+        dx = np.empty_like(x) if out is None else out
 
         if self.n_exc:
             vr, efd_e, xf = x[:, i["vr"]], x[:, i["efd"]], x[:, i["xf"]]
