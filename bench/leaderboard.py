@@ -141,6 +141,12 @@ def _ordered(part: pd.DataFrame) -> list[tuple[str, str]]:
     return sorted(kinds.items(), key=lambda kv: (rank[kv[1]], kv[0] if kv[1] == "floor" else "", order[kv[0]]))
 
 
+def _variables_phrase(df: pd.DataFrame) -> str:
+    """"all 177 variables" from the cells' ``n_vars`` (results before it was recorded: "all variables")."""
+    n = df["n_vars"].dropna() if "n_vars" in df.columns else pd.Series([], dtype=float)
+    return f"all {int(n.max())} variables" if len(n) else "all of the case's variables"
+
+
 def _row_label(est: str, kind: str) -> str:
     return {"reference": f"{est} ({KNOWN})", "baseline": f"{est} (baseline)",
             "floor": f"*{est}: floor, not an estimator*",
@@ -369,7 +375,7 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     parts.append(f"{len(df) - n_floor - n_gap} cells" + (f" and {n_floor} floor rows" if n_floor else "")
                  + (f" and {n_gap} sim-to-sim gap rows" if n_gap else "") + f"; scored on {int(n_test.max()) if len(n_test) else 0} test scenarios of the "
                  f"dataset {str(df['dataset_hash'].dropna().iloc[0])[:16] if df['dataset_hash'].notna().any() else '?'}"
-                 "; ℓ2,rel as defined in `docs/metrics.md` (mean over all 177 variables, ± std over seeds).")
+                 f"; ℓ2,rel as defined in `docs/metrics.md` (mean over {_variables_phrase(df)}, ± std over seeds).")
     parts.append("")
     best = dict(best_table(df))
     parts += ["Rows: estimators; *(baseline)*: what every estimator must beat (`mean`: the training mean; "

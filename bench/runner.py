@@ -307,7 +307,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     n_test = len(test_idx)
     n_lost = int(rec["lost_track"])
     return {**metrics, "fit_s": st["fit_s"], "estimate_s": est_s, "latency_p50_ms": p50, "latency_p99_ms": p99,
-            "n_test_scenarios": n_test, "diverged": diverged, "diverged_share": diverged / n_test,
+            "n_test_scenarios": n_test, "n_vars": len(mapped), "diverged": diverged, "diverged_share": diverged / n_test,
             "lost_track": n_lost, "lost_track_share": n_lost / n_test,
             "failed": diverged + n_lost, "failed_share": (diverged + n_lost) / n_test,
             "recover_median_s": rec["recover_median_s"], "recover_p90_s": rec["recover_p90_s"],

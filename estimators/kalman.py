@@ -159,6 +159,37 @@ class GridProcess:
                                      for k in ("delta", "psifd", "psi1d", "psi1q", "psi2q")])
         self.h_cols = np.concatenate([np.sort(emf_states), np.arange(self.nx, self.n)])
         self.dt, self.substeps, self.tf = dt, int(substeps), pmu_tf
+        self._jacobian_plan()
+
+    def _jacobian_plan(self):
+        """Which columns of A = d rhs / dy one perturbed row of the Jacobian's batch carries.
+
+        A local state (the model's ``local_groups``: speeds, exciter and governor states) reaches
+        only its own machine's rows, and a lag state only its own rate: one row perturbs a whole
+        group, one state per machine, and each column is read off its owner's rows. The EMF states
+        reach every machine and get a row each. At npcc's 140 PMUs that is 186 rows instead of 475;
+        the entries are the same numbers as one row per column, since no row sees two perturbations."""
+        m, nx, n = self.m, self.nx, self.n
+        groups = [g for g in m.local_groups()] + ([np.arange(nx, n)] if n > nx else [])
+        grouped = np.zeros(n, bool)
+        for g in groups:
+            grouped[g] = True
+        singles = np.flatnonzero(~grouped)
+        owner_rows: dict = {}
+        for j, o in enumerate(m.state_owners):
+            owner_rows.setdefault(o, []).append(j)
+        batch = len(singles) + len(groups)
+        pattern = np.zeros((batch, n), bool)  # which states each batch row perturbs
+        pattern[np.arange(len(singles)), singles] = True
+        rows, cols, src = [], [], []  # A[rows, cols] = D[src, rows] / eps[cols] for the grouped columns
+        for r, g in enumerate(groups, start=len(singles)):
+            pattern[r, g] = True
+            for c in g:
+                own = [c] if c >= nx else owner_rows[m.state_owners[c]]
+                rows += own
+                cols += [c] * len(own)
+                src += [r] * len(own)
+        self._jac = (singles, pattern, np.array(rows, int), np.array(cols, int), np.array(src, int))
 
     def ctx_after(self, t):
         """Topology of the interval that starts at t (events at t already applied)."""
@@ -260,16 +291,21 @@ class GridProcess:
         return out
 
     def jacobian_rhs(self, y, ctx, eps=None):
-        """A = d rhs / dy (n, n) by forward differences, one batched call of n + 1 states.
+        """A = d rhs / dy (n, n) by forward differences, one batched call: a row per EMF state, a
+        row per group of local states (see :meth:`_jacobian_plan`), and the unperturbed state.
 
         (Forward, not central: half the model calls, and a truncation error ~eps |f''| that is
         1e-6 of the slopes, far below what the filter's Q allows for; tests compare both.)"""
         n = len(y)
         eps = 1e-6 * (1.0 + np.abs(y)) if eps is None else eps
-        pert = np.concatenate([y + np.diag(eps), y[None]])
+        singles, pattern, rows, cols, src = self._jac
+        pert = np.concatenate([y + pattern * eps, y[None]])
         f = self.rhs(pert, ctx)
         f0 = f[-1]
-        A = (self._wrap_lag_rates(f[:n] - f0) / eps[:, None]).T
+        D = self._wrap_lag_rates(f[:-1] - f0)
+        A = np.zeros((n, n))
+        A[:, singles] = (D[: len(singles)] / eps[singles, None]).T
+        A[rows, cols] = D[src, rows] / eps[cols]
         held_rows = []
         for idx, lo, hi in self.m.limited_states():  # every model's non-windup states
             near_lo, near_hi = y[idx] <= lo + eps[idx], y[idx] >= hi - eps[idx]

@@ -796,6 +796,17 @@ class GridModel:
         where that machine has no such state (a classical machine's fluxes)."""
         return self._state_of.get((kind, self.gen_names[gen]))
 
+    def local_groups(self) -> list[np.ndarray]:
+        """State indices that a finite-difference Jacobian may perturb together, one array per group.
+
+        Every state kind but the EMF's (delta and the four fluxes, which reach every machine through
+        the network) is *local*: it enters the derivatives of its own machine's states only (the speed
+        its angle and its governor; a controller's states its other states and its machine's field or
+        torque). A group is one local kind, one state per machine, so the columns of a group touch
+        disjoint rows: ``state_owners`` names whose rows they are."""
+        emf = {"delta", "psifd", "psi1d", "psi1q", "psi2q"}
+        return [np.asarray(v) for k, v in self.idx.items() if k not in emf and len(v)]
+
     def limited_states(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Every non-windup limited state block of every model, as (state indices, lower limits, upper
         limits), one entry per non-empty block: IEEET1/IEEEX1's ``vr``, TGOV1's ``p1``, then the

@@ -488,3 +488,25 @@ def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
     s = summary(res.full_state()[:1], X_hat[None], names, [v["kind"] for v in vt])
     assert s["coverage"] == 1.0 and not est.failures()
     assert s["l2rel"] < 0.3, s
+
+
+def test_grouped_jacobian_equals_one_row_per_column():
+    """The Kalman Jacobian perturbs the local states (speeds, controllers) a group at a time: on a
+    case with every model, during a fault, it equals plain forward differences, one row per state."""
+    from estimators.events import EventInfo
+    from estimators.kalman import _wrap_rad
+
+    model = GridModel(_every_model_case())
+    layout = (4, 16, 30, 39)
+    proc = GridProcess(model, layout, 0.02, 2, 0.05, EventInfo.from_scenario(FAULT, "oracle"))
+    y = proc.y0()
+    y = y + 1e-3 * np.random.default_rng(3).standard_normal(len(y)) * np.abs(y).clip(1e-2)
+    ctx = proc.ctx_after(FAULT.t_fault)  # the fault on
+    A = proc.jacobian_rhs(y, ctx)
+    eps = 1e-6 * (1 + np.abs(y))
+    f = proc.rhs(np.concatenate([y + np.diag(eps), y[None]]), ctx)
+    d = f[:-1] - f[-1]
+    d[:, proc.nx:] = _wrap_rad(d[:, proc.nx:] * proc.tf) / proc.tf
+    A_plain = (d / eps[:, None]).T
+    assert proc._jac[1].shape[0] < 0.7 * len(y)  # fewer model rows than columns
+    np.testing.assert_allclose(A, A_plain, rtol=0, atol=1e-9 * np.abs(A_plain).max())

@@ -1,7 +1,7 @@
 """Benchmark: how every cost grows with the grid, ieee39 against npcc (and any case given by path).
 
-    python bench/perf/scale.py [--case ieee39 --case npcc ...] [--scenarios 16] [--andes 3]
-                               [--frames 60] [--epochs 3] [--out bench/perf/results/scale.md]
+    python bench/perf/scale.py [--case ieee39 --case npcc ...] [--scenarios 40] [--andes 3]
+                               [--frames 60] [--epochs 5] [--out bench/perf/results/scale.md]
 
 One table, one column per case and one ratio column per case after the first (the 39-bus one):
 
@@ -13,7 +13,8 @@ One table, one column per case and one ratio column per case after the first (th
   world does), seconds per scenario and dsebench's speed-up (skipped without ANDES);
 - dataset memory: MB per scenario (float32, 501 frames) and for the case's preset;
 - each estimator on that small dataset: fit seconds (SHRED and SDN for a fixed ``--epochs``
-  epochs, so that the figure is the cost of training at this size, not of early stopping), and the
+  epochs, so that the figure is the cost of training at this size, not of early stopping; the quicker
+  of two fits), and the
   p50/p99 [ms] of one streaming step over ``--frames`` frames of a test scenario, at A5 and A1
   (every bus), with the PMU errors of IEEE C37.118.1 and the breaker operations told.
 
@@ -102,7 +103,7 @@ def _memory(ds, preset):
 
     per = ds.X[0].size * 4 / 2**20
     n = preset_spec(preset).n_scenarios if preset else 680
-    return per, per * n
+    return per, per * n, n
 
 
 def _problem(ds, case, model, layout):
@@ -152,20 +153,24 @@ def measure(case_name, args):
         out["simulate one scenario alone [s]"] = ours
         out["ANDES, same scenario [s]"] = andes
         out["ANDES / dsebench"] = andes / ours if ours and andes else None
-        per, total = _memory(ds, preset)
+        per, total, n = _memory(ds, preset)
         out["dataset memory [MB per scenario]"] = per
-        out[f"dataset memory, its preset [MB] ({preset or 'paper size'})"] = total
+        out["its preset"] = f"{preset or 'none'} ({n} runs)"
+        out["dataset memory of the preset [MB]"] = total
         for layout in LAYOUTS:
             problem, data = _problem(ds, case, model, layout)
+            out[f"PMUs at {layout}"] = len(problem.layout)
             for name in ESTIMATORS:
                 if layout == "A1" and name in ("mean", "linear"):
                     continue  # no step worth timing twice
-                est = _estimator(name, args.epochs)
-                t0 = time.perf_counter()
-                est.fit(problem, data["train"], data["val"], seed=0)
-                fit = time.perf_counter() - t0
+                fit = np.inf
+                for _ in range(2):  # the quicker of two fits: the first in a process pays torch's and numba's warm-up
+                    est = _estimator(name, args.epochs)
+                    t0 = time.perf_counter()
+                    est.fit(problem, data["train"], data["val"], seed=0)
+                    fit = min(fit, time.perf_counter() - t0)
                 p50, p99 = step_latency(est, data["test"], args.frames)
-                tag = f"{name} {layout} ({len(problem.layout)} PMUs)"
+                tag = f"{name} {layout}"
                 out[f"{tag}: fit [s]"] = fit
                 out[f"{tag}: step p50 [ms]"] = p50
                 out[f"{tag}: step p99 [ms]"] = p99
@@ -176,6 +181,8 @@ def measure(case_name, args):
 def _fmt(v):
     if v is None:
         return "n/a"
+    if isinstance(v, str):
+        return v
     if isinstance(v, int):
         return str(v)
     return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
@@ -191,27 +198,33 @@ def table(cases, results) -> str:
         ratios = []
         for v in vals[1:]:
             b = vals[0]
-            ratios.append(_fmt(v / b) if v is not None and b not in (None, 0) else "n/a")
+            ok = isinstance(v, (int, float)) and isinstance(b, (int, float)) and b != 0
+            ratios.append(_fmt(v / b) if ok else "n/a")
         rows.append([k, *(_fmt(v) for v in vals), *ratios])
     head = ["figure", *cases, *(f"{c} / {cases[0]}" for c in cases[1:])]
     return tabulate(rows, headers=head, tablefmt="github", disable_numparse=True)
 
 
 def _commit():
+    """The short commit, with " (dirty)" where tracked files differ from it."""
+    here = Path(__file__).parent
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent).stdout.strip() or "unknown"
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=here).stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, cwd=here).stdout.strip()
     except OSError:
         return "unknown"
+    return head + (" (dirty)" if dirty else "")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", action="append", help="a built-in case or a case file (repeat; default ieee39, npcc)")
-    ap.add_argument("--scenarios", type=int, default=16, help="runs of the small dataset (default 16)")
+    ap.add_argument("--scenarios", type=int, default=40, help="runs of the small dataset (default 40)")
     ap.add_argument("--andes", type=int, default=3, help="scenarios simulated by ANDES too (0: skip)")
     ap.add_argument("--frames", type=int, default=60, help="frames timed per streaming step figure")
-    ap.add_argument("--epochs", type=int, default=3, help="SHRED's and SDN's fixed training budget")
+    ap.add_argument("--epochs", type=int, default=5, help="SHRED's and SDN's fixed training budget")
     ap.add_argument("--out", default=None, help="also write the table (markdown) here")
     args = ap.parse_args()
     cases = args.case or ["ieee39", "npcc"]
