@@ -167,10 +167,10 @@ class GridProcess:
         A local state (the model's ``local_groups``: speeds, exciter and governor states) reaches
         only its own machine's rows, and a lag state only its own rate: one row perturbs a whole
         group, one state per machine, and each column is read off its owner's rows. The EMF states
-        reach every machine and get a row each. At npcc's 140 PMUs that is 186 rows instead of 475;
+        reach every machine and get a row each. At npcc's 140 PMUs that is 163 rows instead of 475;
         the entries are the same numbers as one row per column, since no row sees two perturbations."""
         m, nx, n = self.m, self.nx, self.n
-        groups = [g for g in m.local_groups()] + ([np.arange(nx, n)] if n > nx else [])
+        groups = list(m.local_groups()) + ([np.arange(nx, n)] if n > nx else [])
         grouped = np.zeros(n, bool)
         for g in groups:
             grouped[g] = True
