@@ -161,22 +161,30 @@ SEXS = ModelSpec(
     ),
 )
 
+#: the voltage input, lead-lag and regulator of the static (ST) exciters, in their DYR order
+_ST_INPUT = (
+    Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
+    Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
+    Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
+)
+_ST_LEAD_LAG = (
+    Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
+    Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
+)
+_ST_KA = Param("KA", "p.u.", "regulator gain", "pos")
+_ST_KC = Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg")
+
 EXST1 = ModelSpec(
     "EXST1",
     "exciter",
     "IEEE Type ST1 static (potential-source, controlled-rectifier) excitation system",
     (),
-    (
-        Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
-        Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
-        Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
-        Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
-        Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
-        Param("KA", "p.u.", "regulator gain", "pos"),
+    _ST_INPUT + _ST_LEAD_LAG + (
+        _ST_KA,
         Param("TA", "s", "regulator time constant", "nonneg"),
         Param("VRMAX", "p.u.", "regulator output upper limit (times Vt)", "any"),
         Param("VRMIN", "p.u.", "regulator output lower limit (times Vt)", "any"),
-        Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg"),
+        _ST_KC,
         Param("KF", "p.u.", "rate feedback gain", "nonneg"),
         Param("TF", "s", "rate feedback time constant", "pos"),
     ),
@@ -188,14 +196,8 @@ ESST3A = ModelSpec(
     "IEEE Type ST3A static exciter (PSS/E's ESST3A): potential- or compound-source controlled rectifier "
     "with an inner field-voltage loop (KM, TM, KG)",
     (),
-    (
-        Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
-        Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
-        Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
-        Param("KM", "p.u.", "forward gain of the inner field-voltage loop", "pos"),
-        Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
-        Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
-        Param("KA", "p.u.", "regulator gain", "pos"),
+    _ST_INPUT + (Param("KM", "p.u.", "forward gain of the inner field-voltage loop", "pos"),) + _ST_LEAD_LAG + (
+        _ST_KA,
         Param("TA", "s", "regulator time constant (0: no regulator lag)", "nonneg"),
         Param("VRMAX", "p.u.", "regulator output upper limit", "any"),
         Param("VRMIN", "p.u.", "regulator output lower limit", "any"),
@@ -203,7 +205,7 @@ ESST3A = ModelSpec(
         Param("KP", "p.u.", "potential circuit gain (magnitude of KP at angle THETAP)", "nonneg"),
         Param("KI", "p.u.", "compound (current) circuit gain", "nonneg"),
         Param("VBMAX", "p.u.", "maximum available exciter voltage", "pos"),
-        Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg"),
+        _ST_KC,
         Param("XL", "p.u.", "reactance of the potential source", "nonneg"),
         Param("VGMAX", "p.u.", "upper limit of the inner loop's feedback KG Efd", "any"),
         Param("THETAP", "deg", "potential circuit phase angle", "any"),
