@@ -80,6 +80,18 @@ class Controller:
                                 f"{np.broadcast_to(hi, values.shape)[k]:.4f}]")
 
 
+def transducer(x, dx, block, vt, tr, t_r):
+    """The measured voltage (B, n) of devices with a transducer lag T_R dVm/dt = Vt - Vm: the state
+    ``x[:, block]`` where the device has one (positions ``tr``, time constants ``t_r[tr]``), Vt
+    itself elsewhere; writes the lag's derivative into ``dx[:, block]``."""
+    if not tr.size:
+        return vt
+    vm = vt.copy()
+    vm[:, tr] = x[:, block]
+    dx[:, block] = (vt[:, tr] - x[:, block]) / t_r[tr]
+    return vm
+
+
 def _lead_lag(x, u, t_lead, t_lag):
     """(y, dx/dt) of (1 + s t_lead)/(1 + s t_lag) realised as t_lag dx/dt = u - x, y = x + (t_lead/t_lag)(u - x)."""
     return x + t_lead / t_lag * (u - x), (u - x) / t_lag
@@ -159,11 +171,7 @@ class EXST1(Controller):
 
     def derivative(self, x, dx, vref, vt, xad=None):
         sl = self.sl
-        vm = vt
-        if self.tr.size:
-            vm = vt.copy()
-            vm[:, self.tr] = x[:, sl["st1_vm"]]
-            dx[:, sl["st1_vm"]] = (vt[:, self.tr] - x[:, sl["st1_vm"]]) / self.TR[self.tr]
+        vm = transducer(x, dx, sl["st1_vm"], vt, self.tr, self.TR)
         va, xf = x[:, sl["st1_va"]], x[:, sl["st1_xf"]]
         lo, hi = self._limits(vt, xad)
         efd = np.minimum(np.maximum(va, lo), hi)  # the output limit (VA itself is not limited)
@@ -265,11 +273,7 @@ class ESST3A(Controller):
 
     def derivative(self, x, dx, vref, vt, xad=None, vt_c=None, it_c=None):
         sl = self.sl
-        vc = vt
-        if self.tr.size:
-            vc = vt.copy()
-            vc[:, self.tr] = x[:, sl["st3_vc"]]
-            dx[:, sl["st3_vc"]] = (vt[:, self.tr] - x[:, sl["st3_vc"]]) / self.TR[self.tr]
+        vc = transducer(x, dx, sl["st3_vc"], vt, self.tr, self.TR)
         y = np.clip(vref - vc, self.VIMIN, self.VIMAX)
         if self.ll.size:
             y = y.copy()

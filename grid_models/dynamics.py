@@ -75,7 +75,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .case import GridCase
-from .controllers import CONTROLLERS, _hold_at_limits
+from .controllers import CONTROLLERS, _hold_at_limits, transducer
 from .errors import CaseDataError, DsebenchError
 from .network import make_ybus
 from .powerflow import run_powerflow
@@ -250,26 +250,20 @@ class GridModel:
                                     f"ZX > 0 in the network file (its X'd), got {g.zsource_x_pu}")
             models.append(rec.model)
             mach.append(rec.params)
-            e = case.dynamic(g, "exciter")
-            if e is not None:
-                if rec.model == "GENCLS":
-                    raise CaseDataError(f"{e.source}: {e.model} of {g.name}: a classical machine (GENCLS) has no "
+            # IEEET1/IEEEX1 and TGOV1 are GridModel's own blocks; the other models are controllers'
+            for group, own, into in (("exciter", ("IEEET1", "IEEEX1"), exc), ("governor", ("TGOV1",), gov)):
+                d = case.dynamic(g, group)
+                if d is None:
+                    continue
+                if group == "exciter" and rec.model == "GENCLS":
+                    raise CaseDataError(f"{d.source}: {d.model} of {g.name}: a classical machine (GENCLS) has no "
                                         "field winding to excite")
-                if e.model in ("IEEET1", "IEEEX1"):
-                    exc.append((k, e.params))
-                elif e.model in CONTROLLERS:
-                    ctrl[e.model].append((k, e))
+                if d.model in own:
+                    into.append((k, d.params))
+                elif d.model in CONTROLLERS:
+                    ctrl[d.model].append((k, d))
                 else:
-                    raise CaseDataError(f"{e.source}: exciter {e.model} of {g.name} is read from the DYR but not "
-                                        "simulated yet")
-            t = case.dynamic(g, "governor")
-            if t is not None:
-                if t.model == "TGOV1":
-                    gov.append((k, t.params))
-                elif t.model in CONTROLLERS:
-                    ctrl[t.model].append((k, t))
-                else:
-                    raise CaseDataError(f"{t.source}: governor {t.model} of {g.name} is read from the DYR but not "
+                    raise CaseDataError(f"{d.source}: {group} {d.model} of {g.name} is read from the DYR but not "
                                         "simulated yet")
             pss = case.dynamic(g, "pss")
             if pss is not None:  # refuse rather than silently simulate without it
@@ -699,11 +693,7 @@ class GridModel:
         if self.n_exc:
             vr, efd_e, xf = x[:, i["vr"]], x[:, i["efd"]], x[:, i["xf"]]
             vabs = np.abs(vt if self._exc_all else vt[:, self.exc_gen])
-            vm = vabs
-            if self.tr_exc.size:
-                vm = vabs.copy()
-                vm[:, self.tr_exc] = x[:, i["vm"]]
-                dx[:, i["vm"]] = (vabs[:, self.tr_exc] - x[:, i["vm"]]) / self.TR[self.tr_exc]
+            vm = transducer(x, dx, i["vm"], vabs, self.tr_exc, self.TR)
             kf_tf = self.KF / self.TF
             vf = kf_tf * efd_e - xf
             vref = ctx.vref[..., :self.n_exc] if self._exc_ctrl else ctx.vref  # IEEET1's references come first

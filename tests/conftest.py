@@ -38,3 +38,35 @@ def andes_case(andes_cases):
         return path
 
     return get
+
+
+@pytest.fixture
+def swings_as_andes(tmp_path):
+    """``check(case, gens, duration)``: a line fault on 16-17 (at 0.5 s, cleared at 0.6 s) simulated by
+    ANDES on dsebench's export of ``case`` and by dsebench: the same equilibrium (the first 25 frames to
+    1e-4 rad) and, for each of ``gens``, speed deviations within 15 % (l2,rel). Returns ANDES's case."""
+    import numpy as np
+
+    import grid_models.andes_world as aw
+    from grid_models.dynamics import Fault, GridModel
+    from grid_models.simulate import Scenario, simulate, variable_table
+
+    def check(case, gens, duration):
+        base = aw.convert_case(case, tmp_path / "case")
+        lines = aw.line_index(case, base)
+        sim = {"duration": duration, "rate": 50.0, "dt": 0.005, "pmu_tf": 0.05}
+        sc = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.5, t_clear=0.6, trip=False)
+        res = aw.run_scenario(case, base, lines, sc, sim, n_frames=int(round(duration * 50)) + 1)
+        assert res["status"] == "ok", res["reason"]
+        X = res["X"].astype(float)
+        model = GridModel(case)
+        own = simulate(model, [sc], duration=duration).full_state()[0]
+        names = [r["name"] for r in variable_table(model)]
+        np.testing.assert_allclose(X[:25], own[:25], atol=1e-4 * 180 / np.pi)  # the same equilibrium
+        for g in gens:  # and the same swing, within the two simulators' gap
+            j = names.index(f"omega_{g}")
+            dw_a, dw_d = X[:, j] - 1, own[:, j] - 1
+            assert np.linalg.norm(dw_a - dw_d) / np.linalg.norm(dw_d) < 0.15
+        return base
+
+    return check

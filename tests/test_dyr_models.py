@@ -418,29 +418,13 @@ def test_a_controller_state_held_at_its_limit_has_a_zero_jacobian_row(block):
 
 
 @pytest.mark.skipif(shutil.which("andes") is None, reason="ANDES is not installed (pip install 'dsebench[andes]')")
-def test_saturated_genrou_and_ieeeg1_swing_as_andes_swings_them(tmp_path):
-    import grid_models.andes_world as aw
-
+def test_saturated_genrou_and_ieeeg1_swing_as_andes_swings_them(swings_as_andes):
     case = _replaced("governor", lambda r: DynamicRecord("IEEEG1", r.bus, r.id, dict(G1_P), r.source),
                      (30, 34, 37))
     sat = dict(S1=0.1, S12=0.4)
     case = dataclasses.replace(case, dynamics=[dataclasses.replace(r, params={**r.params, **sat})
                                                if r.model == "GENROU" else r for r in case.dynamics])
-    base = aw.convert_case(case, tmp_path / "case")
-    lines = aw.line_index(case, base)
-    sim = {"duration": 3.0, "rate": 50.0, "dt": 0.005, "pmu_tf": 0.05}
-    sc = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.5, t_clear=0.6, trip=False)
-    res = aw.run_scenario(case, base, lines, sc, sim, n_frames=151)
-    assert res["status"] == "ok", res["reason"]
-    X = res["X"].astype(float)
-    model = GridModel(case)
-    own = simulate(model, [sc], duration=3.0).full_state()[0]
-    names = [r["name"] for r in variable_table(model)]
-    np.testing.assert_allclose(X[:25], own[:25], atol=1e-4 * 180 / np.pi)  # the same equilibrium
-    for g in ("G01", "G05", "G08"):
-        j = names.index(f"omega_{g}")
-        dw_a, dw_d = X[:, j] - 1, own[:, j] - 1
-        assert np.linalg.norm(dw_a - dw_d) / np.linalg.norm(dw_d) < 0.15
+    swings_as_andes(case, ("G01", "G05", "G08"), 3.0)
 
 
 # ---- the Kalman filters on a case with every model --------------------------------------------------

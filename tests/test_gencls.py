@@ -95,27 +95,9 @@ def test_an_exciter_on_a_classical_machine_is_refused():
 
 
 @pytest.mark.skipif(shutil.which("andes") is None, reason="ANDES is not installed (pip install 'dsebench[andes]')")
-def test_classical_machines_swing_as_andes_swings_them(tmp_path):
-    import grid_models.andes_world as aw
-
-    case = mixed_case()
-    base = aw.convert_case(case, tmp_path / "case")
+def test_classical_machines_swing_as_andes_swings_them(swings_as_andes):
+    base = swings_as_andes(mixed_case(), CLASSICAL, 4.0)  # their swings, within the two simulators' gap
     assert len(base.get("GENCLS", [])) == 3
-    lines = aw.line_index(case, base)
-    sim = {"duration": 4.0, "rate": 50.0, "dt": 0.005, "pmu_tf": 0.05}
-    sc = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.5, t_clear=0.6, trip=False)
-    res = aw.run_scenario(case, base, lines, sc, sim, n_frames=201)
-    assert res["status"] == "ok", res["reason"]
-    X = res["X"].astype(float)
-    model = GridModel(case)
-    own = simulate(model, [sc], duration=4.0).full_state()[0]
-    names = [r["name"] for r in variable_table(model)]
-    pre = slice(0, 25)
-    np.testing.assert_allclose(X[pre], own[pre], atol=1e-4 * 180 / np.pi)  # the same equilibrium
-    for g in CLASSICAL:  # and the same swing of the classical machines, within the two simulators' gap
-        j = names.index(f"omega_{g}")
-        dw_a, dw_d = X[:, j] - 1, own[:, j] - 1
-        assert np.linalg.norm(dw_a - dw_d) / np.linalg.norm(dw_d) < 0.15
 
 
 # ---- IEEEX1 -------------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ import pytest
 from grid_models.dataset import PRESETS, preset_spec
 from grid_models.errors import DsebenchError
 from grid_models.io import loader
-from grid_models.io.loader import BUILTIN_CASES, external_case_dir, load_case, resolve_case
+from grid_models.io.loader import BUILTIN_CASES, external_case_files, load_case, resolve_case
 
 
 @pytest.fixture
@@ -42,7 +42,7 @@ def test_npcc_missing_files_and_missing_package_say_what_to_do(tmp_path, monkeyp
     monkeypatch.delenv("DSEBENCH_NPCC_DIR")
     monkeypatch.setattr(loader.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(DsebenchError, match=r"not shipped .*GPL-3.*pip install 'dsebench\[andes\]'.*DSEBENCH_NPCC_DIR"):
-        external_case_dir("npcc")
+        external_case_files("npcc")
 
 
 def test_npcc_without_its_files_is_a_clean_cli_error(tmp_path, monkeypatch, capsys):

@@ -26,9 +26,9 @@ def builtin_case_dir(name: str) -> Path:
     return CASES_DIR / name
 
 
-def external_case_dir(name: str) -> Path:
-    """The directory holding the files of a built-in case that is not shipped (``external.json``):
-    ``$<env>`` when set, else ``<package>/<package_dir>`` of the installed package (located with
+def external_case_files(name: str) -> tuple[Path, Path]:
+    """(network file, dyr file) of a built-in case that is not shipped (``external.json``), found in
+    ``$<env>`` when set, else in ``<package>/<package_dir>`` of the installed package (located with
     ``importlib.util.find_spec``, which imports nothing)."""
     meta = json.loads((builtin_case_dir(name) / "external.json").read_text())
     files = [meta["network"], meta["dyr"]]
@@ -49,7 +49,7 @@ def external_case_dir(name: str) -> Path:
     missing = [f for f in files if not (d / f).is_file()]
     if missing:
         raise DsebenchError(f"case {name!r}: {', '.join(missing)} not found in {d} ({where})")
-    return d
+    return d / meta["network"], d / meta["dyr"]
 
 
 def _network_reader(path: Path):
@@ -69,9 +69,7 @@ def resolve_case(spec: str | Path, dyr: str | Path | None = None) -> tuple[Path,
         raise DsebenchError(f"case {spec_s!r} not found: not a built-in case ({', '.join(BUILTIN_CASES)}) "
                             "nor an existing file or directory")
     if spec_s in BUILTIN_CASES and (path / "external.json").exists():  # a built-in case not shipped
-        meta = json.loads((path / "external.json").read_text())
-        d = external_case_dir(spec_s)
-        net, found_dyr = d / meta["network"], d / meta["dyr"]
+        net, found_dyr = external_case_files(spec_s)
     elif path.is_dir():
         nets = sorted(p for p in path.iterdir() if p.suffix.lower() in (".raw", ".m"))
         if len(nets) != 1:
