@@ -106,7 +106,7 @@ def _memory(ds, preset):
     return per, per * n, n
 
 
-def _problem(ds, case, model, layout):
+def _problem(ds, X, case, model, layout):
     from estimators.base import Problem, Trajectories
     from estimators.events import EventInfo
     from grid_models.layouts import resolve_layout
@@ -115,7 +115,6 @@ def _problem(ds, case, model, layout):
     buses = resolve_layout(layout, case)
     pmu = PMUModel(alpha=0.0, error_model="c37.118")
     Z, _ = ds.measurements(buses, pmu, seed=0, f_nominal_hz=float(case.frequency_hz))
-    X = np.asarray(ds.X, dtype=np.float64)
     problem = Problem(tuple(buses), tuple(channel_names(buses)), tuple(ds.variable_names),
                       tuple(ds.variables["unit"]), 1.0 / ds.rate, 0.0, 0.0, model, "c37.118")
     scen = ds.scenario_list()
@@ -157,8 +156,9 @@ def measure(case_name, args):
         out["dataset memory [MB per scenario]"] = per
         out["its preset"] = f"{preset or 'none'} ({n} runs)"
         out["dataset memory of the preset [MB]"] = total
+        X = np.asarray(ds.X, dtype=np.float64)  # the true states, shared by every layout
         for layout in LAYOUTS:
-            problem, data = _problem(ds, case, model, layout)
+            problem, data = _problem(ds, X, case, model, layout)
             out[f"PMUs at {layout}"] = len(problem.layout)
             for name in ESTIMATORS:
                 if layout == "A1" and name in ("mean", "linear"):
