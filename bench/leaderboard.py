@@ -107,6 +107,17 @@ def _est_order(df):
     return list(dict.fromkeys(df["estimator"]))
 
 
+def precision_phrase(df) -> str:
+    """Which training precision each estimator's cells used ("fp32: shred, sdn; fp64: ekf, ..."),
+    from the cells' ``train_precision``: bf16 numbers reproduce only on a CPU of the same kind, so
+    a board rebuilt on another machine must show which it used. Empty for results that predate it."""
+    if "train_precision" not in df.columns:
+        return ""
+    cells = _no_floors(df)
+    cells = cells[cells["train_precision"].notna()]
+    return "; ".join(f"{prec}: {', '.join(_est_order(part))}" for prec, part in cells.groupby("train_precision"))
+
+
 def row_kind(r) -> str:
     """"floor", "gap" (the sim-to-sim gap), "baseline", "reference" (a filter that knows the grid
     model in the world where the grid is the model and the events are told: it knows everything but
@@ -411,7 +422,8 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     parts += ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
               f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
               f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
-              f", filterpy {env.get('version_filterpy', '?')}.", "",
+              f", filterpy {env.get('version_filterpy', '?')}."
+              + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
               f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
                                            if rebuilt_by else ""), ""]
     return "\n".join(parts)

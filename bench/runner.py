@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from estimators.base import DEFAULT_PRECISION
 from grid_models.atomic import atomic_write, save_npz
 from grid_models.errors import DsebenchError
 from grid_models.progress import progress_bar
@@ -314,7 +315,8 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "recovered_share": rec["recovered_share"], "world_hash": world.world_hash if world is not None else "",
             "world_redrawn": int(world.n_redrawn) if world is not None else 0,
             "world_failed": n_world_failed, "world_unmapped": len(problem.variables) - len(mapped),
-            **est.layout_diagnostics(), **est.fit_info(), "uses_grid_model": "grid_model" in est.needs,
+            "train_precision": DEFAULT_PRECISION, **est.layout_diagnostics(), **est.fit_info(),
+            "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
             "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), "status_detail": ""}

@@ -34,6 +34,9 @@ from grid_models.errors import DsebenchError
 
 TRAINING_DATA = "training_data"
 GRID_MODEL = "grid_model"
+#: the training precision recorded for an estimator whose ``fit_info`` names none: numpy's float64,
+#: in which every estimator here but the torch networks fits
+DEFAULT_PRECISION = "fp64"
 
 
 class NotFittedError(DsebenchError):
@@ -276,7 +279,12 @@ class Estimator(abc.ABC):
 
     def fit_info(self) -> dict:
         """Facts about the fit for the results table (the chosen configuration, the SVD rank, a
-        search's cost): flat, JSON-serialisable values. Default: none."""
+        search's cost): flat, JSON-serialisable values. Default: none.
+
+        An estimator that trains in a precision other than float64 names the one it actually used
+        as ``train_precision`` ("fp32", "bf16"): the results record it beside the code version
+        (:data:`DEFAULT_PRECISION` where it is not given), since such numbers reproduce only on
+        the same kind of CPU."""
         return {}
 
     def layout_diagnostics(self) -> dict:

@@ -6,7 +6,7 @@ import numpy as np
 
 from grid_models.errors import DsebenchError
 
-from .base import Estimator, InvalidParameter
+from .base import DEFAULT_PRECISION, Estimator, InvalidParameter
 
 
 class Ensemble(Estimator):
@@ -103,6 +103,11 @@ class Ensemble(Estimator):
     def reset_failures(self):
         for m in getattr(self, "fitted_members_", []):
             m.reset_failures()
+
+    def fit_info(self):
+        """The members' training precisions ("fp32", "bf16"; "+"-joined where they differ)."""
+        used = sorted({m.fit_info().get("train_precision", DEFAULT_PRECISION) for m in self.fitted_members_})
+        return {"train_precision": "+".join(used)}
 
     def _save_extra(self, directory):
         for i, m in enumerate(self.fitted_members_):

@@ -57,12 +57,23 @@ def _torch():
     return _TORCH
 
 
+def native_bf16(device="cpu") -> bool:
+    """Whether ``device`` (a torch device or its name) trains in bfloat16 natively: the check that
+    ``train_precision="bf16"`` must pass and that "auto" follows. Tests that force bf16 are skipped
+    where it is false."""
+    torch = _torch()
+    return _native_bf16(torch.device(device) if isinstance(device, str) else device)
+
+
 def _native_bf16(device) -> bool:
     """Whether ``device`` computes bfloat16 natively (CPU: AVX512-BF16 or AMX through oneDNN; CUDA:
-    Ampere or newer). Elsewhere bf16 autocast is emulated and slower than float32."""
+    Ampere or newer). Elsewhere bf16 autocast is emulated and slower than float32 and, on a CPU,
+    oneDNN has no bf16 LSTM at all (its forward primitive cannot be created: torch 2.13 on an AVX2
+    CPU), so an explicit "bf16" is refused there (:meth:`SHRED.check_params`). The one place the
+    capability is asked: tests patch it to play a CPU without bf16 on any host."""
     torch = _torch()
     if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported(including_emulation=False))
+        return torch.cuda.is_available() and bool(torch.cuda.is_bf16_supported(including_emulation=False))
     if device.type != "cpu":
         return False
     try:
@@ -214,6 +225,14 @@ class SHRED(Estimator):
              "'auto', 'cpu', 'cuda' or 'cuda:N'"),
             ("threads", self.threads is None or in_range(self.threads, 1, integer=True), "None or an integer >= 1"),
         ])
+        if self.train_precision == "bf16":  # the device is asked only here: "auto" and "fp32" import no torch
+            device = self._device()
+            if not _native_bf16(device):
+                where = ("this CPU has neither AVX512-BF16 nor AMX" if device.type == "cpu" else
+                         f"device {device} does not compute it")
+                raise InvalidParameter("train_precision", (
+                    f"{type(self).__name__}: train_precision = 'bf16' needs native bfloat16, and {where}; "
+                    "use 'auto' (bf16 where native, float32 elsewhere) or 'fp32'"))
 
     def _check_data(self, train, val):
         """A lag window must fit in a scenario (else every window would be padding)."""
@@ -263,7 +282,7 @@ class SHRED(Estimator):
 
     def fit_info(self):
         return {"svd_rank": int(self.rank_), "epochs_run": int(len(self.history_)),
-                "selected_epoch": int(self.selected_["epoch"])}
+                "selected_epoch": int(self.selected_["epoch"]), "train_precision": self.train_precision_used_}
 
     # ---- inference --------------------------------------------------------------------------------
     def _decode(self, coeffs: np.ndarray) -> np.ndarray:
@@ -318,7 +337,8 @@ class SHRED(Estimator):
     def _fitted_arrays(self):
         return {"z_mean": self.z_mean_, "z_std": self.z_std_, "x_mean": self.x_mean_, "x_std": self.x_std_,
                 "basis": self.basis_, "singular_values": self.singular_values_, "history": self.history_,
-                "selected": np.array([self.selected_["epoch"], self.selected_["weights"] == "raw"], dtype=np.int64)}
+                "selected": np.array([self.selected_["epoch"], self.selected_["weights"] == "raw"], dtype=np.int64),
+                "train_precision": np.array(self.train_precision_used_)}
 
     def _save_extra(self, directory: Path):
         torch = _torch()
@@ -332,6 +352,7 @@ class SHRED(Estimator):
         self.history_ = arrays["history"]
         epoch, raw = (int(v) for v in arrays["selected"])
         self.selected_ = {"epoch": epoch, "weights": "raw" if raw else "average"}
+        self.train_precision_used_ = str(arrays["train_precision"]) if "train_precision" in arrays else "unknown"
         self.rank_ = self.basis_.shape[1]
         net = _build_net(len(self.z_mean_), self.rank_, self._lags, self.hidden_size, self.num_layers,
                          tuple(self.decoder_sizes), self.dropout, self.recurrent)
@@ -364,7 +385,9 @@ class _Training:
         dev = self.dev = est._device()
         # "auto": bf16 autocast where the device computes it natively (1.5x faster LSTM training
         # on this project's CPUs), float32 elsewhere; inference is always float32
+        # on a device without it, an explicit "bf16" was refused by check_params before anything ran
         self.bf16 = (est.train_precision == "bf16") or (est.train_precision == "auto" and _native_bf16(dev))
+        est.train_precision_used_ = "bf16" if self.bf16 else "fp32"
         self.net = _build_net(C, est.rank_, est._lags, est.hidden_size, est.num_layers, tuple(est.decoder_sizes),
                               est.dropout, est.recurrent).to(dev)
         self.opt = torch.optim.AdamW(self.net.parameters(), lr=est.lr, weight_decay=est.weight_decay)

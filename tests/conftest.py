@@ -9,6 +9,16 @@ import pytest
 from grid_models.io import load_case
 
 
+@pytest.fixture
+def no_native_bf16(monkeypatch):
+    """Play a CPU without native bfloat16 (no AVX512-BF16, no AMX: an AVX2 EPYC), whatever the host:
+    SHRED's one capability check answers False, so "auto" trains in float32 and an explicit "bf16"
+    is refused. A host with AMX would otherwise hide that path (issue 22)."""
+    import estimators.shred
+
+    monkeypatch.setattr(estimators.shred, "_native_bf16", lambda device: False)
+
+
 @pytest.fixture(scope="session")
 def ieee39():
     return load_case("ieee39")

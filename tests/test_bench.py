@@ -171,15 +171,20 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert (broken["status"] == "error").all() and broken["error"].str.contains("bogus").all()
     for col in ("fit_s", "latency_p50_ms", "latency_p99_ms", "diverged", "lost_track", "recover_median_s",
                 "obs_verdict", "env_commit", "env_version_torch", "seed", "dataset_hash", "l2rel_dx", "l2rel_theta",
-                "mismatch", "events", "world_hash"):
+                "mismatch", "events", "world_hash", "train_precision"):
         assert col in df.columns
+    from estimators.shred import native_bf16
+
+    # the precision each cell trained in, beside code_version, and on the board's footer
+    assert set(ok.loc[ok["estimator"] == "SDN", "train_precision"]) == {"bf16" if native_bf16() else "fp32"}
+    assert set(ok.loc[ok["estimator"] == "EKF", "train_precision"]) == {"fp64"}
     assert df.loc[df["mismatch"] > 0, "world_hash"].str.len().min() > 0
     md = (lb / "tiny.md").read_text()
     for heading in ("## Mean ℓ2,rel [%]", "## Mean ℓ2,rel of Δx [%]", "per variable class",
                     "Failures: divergences, lost tracks", "Observability of each layout", "Per-step latency",
                     "grid ≠ design model (mismatch 0.05)", "the paper's world", "Reproduce: `dsebench run",
                     "SVD floor (η = 0.99): floor, not an estimator", "EKF (model and events known)",
-                    "Best deployable estimator per layout"):
+                    "Best deployable estimator per layout", "Training precision: "):
         assert heading in md
     assert (lb / "tiny-heatmap.png").exists() and (lb / "tiny-reconstruction.png").exists()
 
@@ -219,6 +224,25 @@ def test_a_wrong_hyperparameter_stops_the_run_before_any_cell(tmp_path, monkeypa
     err = capsys.readouterr().err
     assert f"{suite}: key 'estimators[2].params.lr_schedule': SHRED: lr_schedule must be" in err
     assert "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.parametrize("params, key", [
+    ('name = "shred"\nparams = { train_precision = "bf16" }', "estimators[2].params.train_precision"),
+    ('name = "tuned"\nparams = { estimator = { name = "sdn" }, grid = { train_precision = ["fp32", "bf16"] } }',
+     "estimators[2].params.grid.train_precision"),
+    ('name = "ensemble"\nparams = { members = [{ name = "sdn", params = { train_precision = "bf16" } }] }',
+     "estimators[2].params.members[0].params.train_precision"),
+])
+def test_explicit_bf16_without_native_bf16_stops_the_run_at_suite_load(tmp_path, monkeypatch, capsys, no_native_bf16,
+                                                                      params, key):
+    suite = _suite(tmp_path, extra=f"[[estimators]]\n{params}\n")
+    monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("no cell may run"))
+    monkeypatch.setattr("grid_models.dataset.build_dataset", lambda *a, **k: pytest.fail("nothing may be built"))
+    out = tmp_path / "out"
+    assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb")]) == 2
+    err = capsys.readouterr().err
+    assert f"{suite}: key '{key}'" in err and "train_precision = 'bf16' needs native bfloat16" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_only_selects_cells(tmp_path):

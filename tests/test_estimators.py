@@ -10,7 +10,7 @@ from estimators import registry, window_kernel
 from estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
 from estimators.ensemble import Ensemble
 from estimators.kalman import EKF, UKF
-from estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, svd_rank
+from estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, native_bf16, svd_rank
 from estimators.testing import check_data, check_estimator, parametrize_with_checks
 
 FAST = dict(epochs=3, window_fraction=0.5, val_windows=0)
@@ -73,18 +73,73 @@ def test_shred_training_options_take_effect_and_are_seeded():
     z = d.test.Z[0]
 
     def fit(**options):
-        return SHRED(lags=4, **FAST, **options).fit(d.problem, d.train, d.val, seed=3)
+        return SHRED(lags=4, **FAST, train_precision="fp32", **options).fit(d.problem, d.train, d.val, seed=3)
 
-    fp32, bf16 = fit(train_precision="fp32"), fit(train_precision="bf16")
-    cosine = fit(train_precision="bf16", lr_schedule="cosine")
-    raw = fit(train_precision="bf16", ema_decay=0.0)  # the raw weights only, no moving average
-    np.testing.assert_array_equal(bf16.estimate(z), fit(train_precision="bf16").estimate(z))  # seeded: identical
-    assert all(np.isfinite(e.estimate(z)).all() for e in (fp32, bf16, cosine, raw))
-    assert not np.array_equal(fp32.estimate(z), bf16.estimate(z))
-    assert not np.array_equal(bf16.estimate(z), cosine.estimate(z))
+    plain = fit()
+    cosine = fit(lr_schedule="cosine")
+    raw = fit(ema_decay=0.0)  # the raw weights only, no moving average
+    np.testing.assert_array_equal(plain.estimate(z), fit().estimate(z))  # seeded: identical
+    assert all(np.isfinite(e.estimate(z)).all() for e in (plain, cosine, raw))
+    assert not np.array_equal(plain.estimate(z), cosine.estimate(z))
     # the same raw training either way; averaging adds the average's scores (columns 2, 3) beside it
-    np.testing.assert_array_equal(raw.history_[:, 2:4], bf16.history_[:, 4:])
-    assert np.isnan(raw.history_[:, 4:]).all() and not np.allclose(bf16.history_[:, 2:4], bf16.history_[:, 4:])
+    np.testing.assert_array_equal(raw.history_[:, 2:4], plain.history_[:, 4:])
+    assert np.isnan(raw.history_[:, 4:]).all() and not np.allclose(plain.history_[:, 2:4], plain.history_[:, 4:])
+    assert plain.fit_info()["train_precision"] == "fp32"
+
+
+@pytest.mark.skipif(not native_bf16(), reason="this CPU trains in bf16 only emulated (no AVX512-BF16 or AMX): "
+                                              "an explicit 'bf16' is refused here (test_explicit_bf16_is_refused...)")
+def test_shred_bf16_training_is_seeded_and_differs_from_float32():
+    d = check_data()
+    z = d.test.Z[0]
+
+    def fit(precision):
+        return SHRED(lags=4, **FAST, train_precision=precision).fit(d.problem, d.train, d.val, seed=3)
+
+    bf16 = fit("bf16")
+    np.testing.assert_array_equal(bf16.estimate(z), fit("bf16").estimate(z))
+    assert np.isfinite(bf16.estimate(z)).all() and not np.array_equal(fit("fp32").estimate(z), bf16.estimate(z))
+    assert bf16.fit_info()["train_precision"] == "bf16"
+    assert fit("auto").fit_info()["train_precision"] == "bf16"
+
+
+# ---- a CPU without native bf16, played on every host (issue 22) ------------------------------------
+@parametrize_with_checks([SHRED(lags=6, **FAST), SDN(**FAST),
+                          Ensemble(members=[SDN(**FAST), SHRED(lags=4, **FAST)], layouts=[(16,), (39,)])])
+def test_builtin_contract_without_native_bf16(estimator, check, no_native_bf16):
+    check(estimator)
+
+
+def test_auto_precision_trains_in_float32_without_native_bf16(no_native_bf16):
+    d = check_data()
+    z = d.test.Z[0]
+    auto = SHRED(lags=4, **FAST).fit(d.problem, d.train, d.val, seed=3)
+    fp32 = SHRED(lags=4, **FAST, train_precision="fp32").fit(d.problem, d.train, d.val, seed=3)
+    np.testing.assert_array_equal(auto.estimate(z), fp32.estimate(z))
+    assert auto.fit_info()["train_precision"] == "fp32"
+    ens = Ensemble(members=[SDN(**FAST), SHRED(lags=4, **FAST)]).fit(d.problem, d.train, d.val)
+    assert ens.fit_info() == {"train_precision": "fp32"}
+
+
+@pytest.mark.parametrize("cls", [SHRED, SDN])
+def test_explicit_bf16_is_refused_before_training_without_native_bf16(cls, no_native_bf16, monkeypatch):
+    d = check_data()
+    est = cls(**FAST, train_precision="bf16")
+    monkeypatch.setattr("estimators.shred._Training.__init__", lambda *a: pytest.fail("no training may start"))
+    for call in (est.check_params, lambda: est.fit(d.problem, d.train, d.val),
+                 lambda: est.start_training(d.problem, d.train, d.val)):
+        with pytest.raises(InvalidParameter, match="train_precision = 'bf16' needs native bfloat16, and this CPU "
+                                                   "has neither AVX512-BF16 nor AMX; use 'auto'") as e:
+            call()
+        assert e.value.param == "train_precision"
+    assert not est.is_fitted()
+
+
+def test_saved_shred_keeps_its_training_precision(tmp_path):
+    d = check_data()
+    est = SHRED(lags=4, **FAST, train_precision="fp32").fit(d.problem, d.train, d.val)
+    again = Estimator.load(est.save(tmp_path / "m"))
+    assert again.fit_info()["train_precision"] == "fp32"
 
 
 @pytest.mark.parametrize("bad", [dict(lr_schedule="linear"), dict(train_precision="fp16"), dict(select_on="mse"),
