@@ -13,7 +13,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 from tabulate import tabulate
 
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.errors import DsebenchError
 
 
 def _version() -> str:
@@ -38,9 +38,9 @@ def _print_json(obj) -> None:
 
 # ---- grid -----------------------------------------------------------------------------------
 def cmd_grid_info(args) -> int:
-    from grid_models.io import load_case
-    from grid_models.layouts import named_layouts
-    from grid_models.shortcircuit import short_circuit_power
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import named_layouts
+    from dsebench.grid_models.shortcircuit import short_circuit_power
 
     case = load_case(args.case, args.dyr)
     sc = short_circuit_power(case)
@@ -85,8 +85,8 @@ def cmd_grid_info(args) -> int:
 
 
 def cmd_grid_powerflow(args) -> int:
-    from grid_models.io import load_case
-    from grid_models.powerflow import run_powerflow
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.powerflow import run_powerflow
 
     # a power flow needs the network only: a DYR is read (and checked) when given with --dyr
     case = load_case(args.case, args.dyr, dynamics=args.dyr is not None)
@@ -108,8 +108,8 @@ def cmd_grid_powerflow(args) -> int:
 
 
 def cmd_grid_export(args) -> int:
-    from grid_models.export import export_psse
-    from grid_models.io import load_case
+    from dsebench.grid_models.export import export_psse
+    from dsebench.grid_models.io import load_case
 
     case = load_case(args.case, args.dyr)
     raw, dyr = export_psse(case, args.out)
@@ -136,10 +136,10 @@ def _parse_z(text: str) -> complex:
 def cmd_simulate(args) -> int:
     import pandas as pd
 
-    from grid_models.dynamics import Fault, GridModel
-    from grid_models.atomic import atomic_write
-    from grid_models.io import load_case
-    from grid_models.simulate import Scenario, simulate, variable_table
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.atomic import atomic_write
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
     case = load_case(args.case, args.dyr)
     model = GridModel(case)
@@ -185,14 +185,14 @@ def cmd_simulate(args) -> int:
 
 # ---- dataset --------------------------------------------------------------------------------
 def cmd_dataset_build(args) -> int:
-    from grid_models.dataset import build_dataset, default_dir, preset_spec
+    from dsebench.grid_models.dataset import build_dataset, default_dir, preset_spec
 
-    from grid_models.perturb import check_mismatch
+    from dsebench.grid_models.perturb import check_mismatch
 
     for mismatch in args.mismatch or []:  # a bad value fails before anything is simulated
         check_mismatch(mismatch)
     if "andes" in (args.world or []):  # a missing ANDES fails before anything is simulated
-        from grid_models.andes_world import andes_version
+        from dsebench.grid_models.andes_world import andes_version
 
         andes_version()
     spec = preset_spec(args.preset, n_scenarios=args.scenarios, seed=args.seed, case=args.case)
@@ -206,7 +206,7 @@ def cmd_dataset_build(args) -> int:
     for mismatch in args.mismatch or []:  # the grid's worlds: the test scenarios re-simulated, nothing else
         import time
 
-        from grid_models.worlds import build_world
+        from dsebench.grid_models.worlds import build_world
 
         t0 = time.perf_counter()
         w = build_world(ds, mismatch, seed=args.world_seed, split="test", n_jobs=args.jobs, progress=not args.json)
@@ -248,9 +248,9 @@ def _andes_world_info(ds, args) -> dict:
     """Build the andes world of the test split; its summary, with the sim-to-sim gap per class."""
     import time
 
-    from bench.metrics import CLASSES
-    from bench.runner import sim_gap
-    from grid_models.andes_world import build_andes_world
+    from dsebench.bench.metrics import CLASSES
+    from dsebench.bench.runner import sim_gap
+    from dsebench.grid_models.andes_world import build_andes_world
 
     t0 = time.perf_counter()
     w = build_andes_world(ds, split="test", n_jobs=args.jobs, progress=not args.json)
@@ -266,7 +266,7 @@ def _andes_world_info(ds, args) -> dict:
 
 
 def cmd_dataset_info(args) -> int:
-    from grid_models.dataset import load_dataset
+    from dsebench.grid_models.dataset import load_dataset
 
     ds = load_dataset(args.path)
     m = ds.manifest
@@ -283,10 +283,10 @@ def cmd_dataset_info(args) -> int:
 
 # ---- observability ----------------------------------------------------------------------------
 def cmd_observability(args) -> int:
-    from estimators.observability import analyse
-    from grid_models.dynamics import GridModel
-    from grid_models.io import load_case
-    from grid_models.layouts import resolve_layout
+    from dsebench.estimators.observability import analyse
+    from dsebench.grid_models.dynamics import GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
 
     case = load_case(args.case, args.dyr)
     layout = resolve_layout(args.layout, case)
@@ -318,9 +318,9 @@ def cmd_run(args) -> int:
         share = str(max(1, (os.cpu_count() or 1) // args.jobs))
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, share)
-    from bench.report import write_report
-    from bench.runner import run_suite
-    from bench.suite import load_suite
+    from dsebench.bench.report import write_report
+    from dsebench.bench.runner import run_suite
+    from dsebench.bench.suite import load_suite
 
     suite = load_suite(args.suite)
     out = args.out or f"results/{suite.name}"
@@ -344,12 +344,12 @@ def cmd_report(args) -> int:
     import json as _json
     from pathlib import Path
 
-    from bench.report import write_report
+    from dsebench.bench.report import write_report
 
     results = Path(args.results)
     cells = sorted((results / "cells").glob("*.json")) if results.is_dir() else []
     if results.is_dir() and cells and not (results / "results.parquet").exists():
-        from bench.runner import collect
+        from dsebench.bench.runner import collect
 
         collect(results)
     name = args.suite or (_json.loads(cells[0].read_text())["suite"] if cells else results.stem)
@@ -359,7 +359,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from bench.compare import compare, parse_rules, read_results
+    from dsebench.bench.compare import compare, parse_rules, read_results
 
     rules = parse_rules(args.fail_on)
     table, violations = compare(read_results(args.old), read_results(args.new), rules)
@@ -374,8 +374,8 @@ def cmd_compare(args) -> int:
 # ---- list -----------------------------------------------------------------------------------
 def cmd_list(args) -> int:
     if args.what == "layouts":
-        from grid_models.io import load_case
-        from grid_models.layouts import named_layouts
+        from dsebench.grid_models.io import load_case
+        from dsebench.grid_models.layouts import named_layouts
 
         layouts = named_layouts(load_case(args.case, args.dyr))
         if args.json:
@@ -384,7 +384,7 @@ def cmd_list(args) -> int:
             print(tabulate([(k, len(v), " ".join(f"{b:02d}" for b in v)) for k, v in layouts.items()],
                            headers=["layout", "PMUs", "buses"]))
     elif args.what == "estimators":
-        from estimators.registry import check_all
+        from dsebench.estimators.registry import check_all
 
         entries = check_all()
         rows = [{"name": e.name, "target": e.target, "origin": e.origin, "status": "ok" if e.error is None else
@@ -395,7 +395,7 @@ def cmd_list(args) -> int:
             print(tabulate([(r["name"], r["origin"], r["target"], r["status"] if r["error"] is None else r["error"])
                             for r in rows], headers=["estimator", "from", "class", "status"]))
     elif args.what == "suites":
-        from bench.suite import load_suite, shipped_suites
+        from dsebench.bench.suite import load_suite, shipped_suites
 
         rows = []
         for name in shipped_suites():
@@ -407,7 +407,7 @@ def cmd_list(args) -> int:
             print(tabulate([(r["name"], r["cells"], r["description"]) for r in rows],
                            headers=["suite", "cells", "description"]))
     elif args.what == "cases":
-        from grid_models.io import BUILTIN_CASES
+        from dsebench.grid_models.io import BUILTIN_CASES
 
         if args.json:
             _print_json(list(BUILTIN_CASES))

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 from tabulate import tabulate
 
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.errors import DsebenchError
 
 IDENTITY = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed"]
 RULE = re.compile(r"^\s*([A-Za-z0-9_]+)\s*:\s*\+\s*([0-9.]+)\s*(%?)\s*$")

@@ -71,9 +71,9 @@ def svd_projection(X_train, X_test, energy: float) -> tuple[np.ndarray, int]:
     """The test states projected onto the training states' SVD basis at energy eta, and its rank.
 
     ``X_train`` (..., n_vars), ``X_test`` (n, T, n_vars) in physical units; the basis is the one
-    SHRED fits (:func:`estimators.svd.fit_basis`: training standardisation, rank by cumulative
+    SHRED fits (:func:`dsebench.estimators.svd.fit_basis`: training standardisation, rank by cumulative
     energy), so the projection is exactly what a perfect decoder to its coefficients outputs."""
-    from estimators.svd import check_energy, fit_basis
+    from dsebench.estimators.svd import check_energy, fit_basis
 
     X_test = np.asarray(X_test, dtype=np.float64)
     check_energy(energy)

@@ -6,14 +6,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from grid_models.atomic import atomic_write
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.atomic import atomic_write
+from dsebench.grid_models.errors import DsebenchError
 
 from . import plots
 from .compare import read_results
 from .leaderboard import render
 
-LEADERBOARDS = Path(__file__).resolve().parents[1] / "leaderboards"
+#: where boards go by default: leaderboards/ of the working folder, as results/ is (from the
+#: project root, its committed boards; elsewhere, a user's own folder, never the installed package)
+LEADERBOARDS = Path("leaderboards")
 
 
 RUN_COMMAND = "run_command.txt"  # beside the results: the command that produced them
@@ -70,8 +72,8 @@ def _in_suite_order(df: pd.DataFrame, suite_name: str) -> pd.DataFrame:
 
 
 def _variable_names(df: pd.DataFrame):
-    from grid_models.dynamics import GridModel
-    from grid_models.io import load_case
-    from grid_models.simulate import variable_table
+    from dsebench.grid_models.dynamics import GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.simulate import variable_table
 
     return [v["name"] for v in variable_table(GridModel(load_case("ieee39")))]

@@ -2,14 +2,14 @@
 
 Every cell gets the same data as every other cell of its sweep point: the dataset's split,
 measurements drawn with the cell's seed (noise and dropouts), the same test scenarios, and the
-same metric code (:mod:`bench.metrics`).
+same metric code (:mod:`dsebench.bench.metrics`).
 
 Fit once, score in many worlds: cells that differ only in their world (mismatch, events) share
-one fit (:meth:`bench.suite.Cell.fit_key`); the runner fits it once, saves it in
+one fit (:meth:`dsebench.bench.suite.Cell.fit_key`); the runner fits it once, saves it in
 ``OUT/fits/<fit key>/`` (so that a later run that adds a world loads it) and scores it in each
 world: the test scenarios simulated on the perturbed grids of that mismatch
-(:mod:`grid_models.worlds`, built once before the cells run), and what the estimator is told of
-each scenario's events (an :class:`estimators.events.EventInfo` at the cell's level, never the
+(:mod:`dsebench.grid_models.worlds`, built once before the cells run), and what the estimator is told of
+each scenario's events (an :class:`dsebench.estimators.events.EventInfo` at the cell's level, never the
 true scenario). A fit sees the training and validation data of the design model and no events.
 
 A cell's result is written to ``OUT/cells/<key>.json`` the moment its group finishes
@@ -31,20 +31,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from estimators.base import DEFAULT_PRECISION
-from grid_models.atomic import atomic_write, save_npz
-from grid_models.errors import DsebenchError
-from grid_models.progress import progress_bar
+from dsebench.estimators.base import DEFAULT_PRECISION
+from dsebench.grid_models.atomic import atomic_write, save_npz
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.progress import progress_bar
 
 from .environment import code_version, environment
-from .suite import Cell, Suite
+from .suite import Cell, Suite, build_estimator, layout_buses
 
 _CACHE: dict = {}
 
 
 def dataset_for(suite_dataset: dict):
     """Build (or reuse from the cache) the suite's dataset."""
-    from grid_models.dataset import build_dataset, preset_spec
+    from dsebench.grid_models.dataset import build_dataset, preset_spec
 
     spec = preset_spec(suite_dataset.get("preset", "paper"), n_scenarios=suite_dataset.get("scenarios"),
                        seed=suite_dataset.get("seed"))
@@ -53,40 +53,6 @@ def dataset_for(suite_dataset: dict):
         _CACHE.clear()
         _CACHE[key] = build_dataset(spec, preset=suite_dataset.get("preset", "paper"), progress=False)
     return _CACHE[key]
-
-
-def layout_buses(layout: str, case) -> list[int]:
-    from grid_models.layouts import resolve_layout
-
-    if "+" in layout:  # an ensemble over clusters: the union of its members' layouts
-        buses: list[int] = []
-        for part in layout.split("+"):
-            buses += [b for b in resolve_layout(part, case) if b not in buses]
-        return buses
-    return resolve_layout(layout, case)
-
-
-def build_estimator(cell: Cell, case):
-    from estimators.registry import make_estimator
-
-    spec = cell.estimator
-    params = dict(spec.params)
-    if spec.name == "ensemble":
-        members = params.pop("members", [])
-        if not members:
-            raise DsebenchError(f"ensemble {spec.label!r}: params.members is empty")
-        n = len(spec.layouts) if spec.layouts else len(members)
-        if len(members) == 1:
-            members = members * n
-        built = [make_estimator(m["name"], **m.get("params", {})) for m in members]
-        layouts = [layout_buses(lay, case) for lay in spec.layouts] if spec.layouts else None
-        return make_estimator("ensemble", members=built, layouts=layouts, **params)
-    if spec.name == "tuned":
-        inner = params.pop("estimator", None)
-        if not isinstance(inner, dict) or "name" not in inner:
-            raise DsebenchError(f"tuned {spec.label!r}: params.estimator must be a table {{name, params}}")
-        return make_estimator("tuned", estimator=make_estimator(inner["name"], **inner.get("params", {})), **params)
-    return make_estimator(spec.name, **params)
 
 
 def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_nominal_hz: float = 60.0,
@@ -99,7 +65,7 @@ def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_n
     The measurements are drawn over the whole dataset with the test rows replaced by the world's,
     so that at mismatch 0 every scenario gets exactly the noise it always had, and in any world
     the noise of a scenario does not depend on which world it is."""
-    from grid_models.pmu import measure, pmu_columns
+    from dsebench.grid_models.pmu import measure, pmu_columns
 
     X_all = np.asarray(ds.X)
     X_test, world, ok = _world_rows(ds, simulator, mismatch, seed, test_idx, progress)
@@ -123,11 +89,11 @@ def _world(ds, simulator: str, mismatch: float, seed: int, progress=False, n_job
     if key not in _WORLDS:
         _WORLDS.clear()
         if simulator == "andes":
-            from grid_models.andes_world import build_andes_world
+            from dsebench.grid_models.andes_world import build_andes_world
 
             _WORLDS[key] = build_andes_world(ds, split="test", n_jobs=n_jobs, progress=progress)
         elif simulator == "dsebench":
-            from grid_models.worlds import build_world
+            from dsebench.grid_models.worlds import build_world
 
             _WORLDS[key] = build_world(ds, float(mismatch), seed=int(seed), split="test", n_jobs=n_jobs,
                                        progress=progress)
@@ -203,10 +169,10 @@ def _fitted(cell, suite_dataset, evaluation, out_dir: Path, state: dict):
 
 
 def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
-    from estimators.base import Estimator, Problem, Trajectories
-    from grid_models.dynamics import GridModel
-    from grid_models.io import load_case
-    from grid_models.pmu import PMUModel, channel_names
+    from dsebench.estimators.base import Problem, Trajectories
+    from dsebench.grid_models.dynamics import GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.pmu import PMUModel, channel_names
 
     case = load_case(ds.manifest["spec"]["case"])
     buses = layout_buses(cell.layout, case)
@@ -224,7 +190,7 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
     fit_dir = out_dir / "fits" / fit_key
     if (fit_dir / "estimator.json").exists():
         try:
-            state["est"] = Estimator.load(fit_dir, grid)
+            state["est"] = type(est).load(fit_dir, grid)  # (a class from a file is found by its own class)
             state["fit_s"] = json.loads((fit_dir / "fit.json").read_text())["fit_s"]
             return state
         except Exception:  # an unreadable saved fit is refitted
@@ -261,9 +227,9 @@ def _delay(evaluation) -> int:
 
 
 def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> dict:
-    from bench.metrics import recovery, summary
-    from estimators.base import Trajectories
-    from estimators.events import EventInfo
+    from dsebench.bench.metrics import recovery, summary
+    from dsebench.estimators.base import Trajectories
+    from dsebench.estimators.events import EventInfo
 
     st = _fitted(cell, suite_dataset, evaluation, out_dir, state)
     if st["skip"]:
@@ -284,9 +250,9 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     told = [EventInfo.from_scenario(scen[i], cell.events, delay_frames=_delay(evaluation), dt=problem.dt)
             for i in test_idx]
     test = Trajectories(Z_test, X_test, told)
-    est.reset_failures()
     t0 = time.perf_counter()
-    X_hat = est.estimate_many(test.Z, test.events)
+    run = est.run_streams(test.Z, test.events)  # the estimates, with each stream's failures
+    X_hat = run.X
     est_s = time.perf_counter() - t0
     kinds = list(ds.variables["kind"])
     # variables the world's simulator has no counterpart for are scored as missing: left out, counted
@@ -296,7 +262,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     clear_frame = np.array([int(np.floor(scen[i].t_clear / problem.dt + 1e-9)) + 1 for i in test_idx])
     rec = recovery(test.X[:, :, mapped], X_hat[:, :, mapped], np.minimum(clear_frame, X_hat.shape[1] - 1),
                    problem.dt)
-    fails = est.failures()
+    fails = [f for stream in run.failures for f in stream]
     diverged = sum(1 for f in fails if f.get("kind") == "diverged")
     p50, p99 = step_latency(est, test, int(evaluation.get("latency_steps", 100)))
     samples = out_dir / "samples"
@@ -439,7 +405,7 @@ FLOOR_NAME = "svd_floor"
 
 def suite_energies(suite: Suite, case=None) -> list[float]:
     """Every SVD energy eta an estimator of the suite uses (its own, a member's, a search's grid)."""
-    from grid_models.io import load_case
+    from dsebench.grid_models.io import load_case
 
     case = case if case is not None else load_case("ieee39")
     found: set[float] = set()
@@ -503,7 +469,7 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = No
     kinds = list(ds.variables["kind"])
     names = list(ds.variable_names)
     version = code_version()
-    from grid_models.io import load_case
+    from dsebench.grid_models.io import load_case
 
     case = load_case(ds.manifest["spec"]["case"])
     scores: dict = {}

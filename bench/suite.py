@@ -5,7 +5,7 @@ A suite::
     name = "smoke"                       # optional; defaults to the file name
     description = "..."
     [dataset]
-    preset = "small"                     # a grid_models.dataset preset; optional overrides:
+    preset = "small"                     # a dsebench.grid_models.dataset preset; optional overrides:
     scenarios = 40                       #   n_scenarios, seed
     seed = 0
     [evaluation]
@@ -36,7 +36,7 @@ A suite::
 A fit depends on the estimator, its parameters, the layout, noise, dropout, seed and the
 training data; ``simulator``, ``mismatch`` and ``events`` are the world it is scored in. The runner fits each
 estimator once per fit point and scores it in every world of the sweep (see
-:mod:`bench.runner`).
+:mod:`dsebench.bench.runner`).
 """
 
 from __future__ import annotations
@@ -48,8 +48,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from grid_models.errors import DsebenchError
-from grid_models.pmu import parse_noise
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.pmu import parse_noise
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 
@@ -76,13 +76,16 @@ class SuiteError(DsebenchError):
 
 @dataclass(frozen=True)
 class EstimatorSpec:
-    name: str
+    name: str  # as the suite writes it: a registered name or a target ("my_est.py:MyEstimator")
     label: str
-    params: dict
+    params: dict  # targets inside (members, a search's estimator) made absolute
     layouts: tuple | None = None  # an ensemble over these layouts (its own layout axis value)
+    target: str = ""  # a file target made absolute (what the runner loads), else ""
+    sources: tuple = ()  # sha256 of every estimator file the spec names: an edited file is a new fit
 
     def key(self) -> str:
-        return json.dumps({"name": self.name, "params": self.params, "layouts": self.layouts}, sort_keys=True)
+        return json.dumps({"name": self.name, "params": self.params, "layouts": self.layouts,
+                           **({"sources": list(self.sources)} if self.sources else {})}, sort_keys=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -205,7 +208,7 @@ def load_suite(spec: str) -> Suite:
             _fail(path, need, "missing")
     ds = data["dataset"]
     _check_keys(path, "dataset", ds, DATASET_KEYS)
-    from grid_models.dataset import PRESETS
+    from dsebench.grid_models.dataset import PRESETS
 
     if ds.get("preset", "paper") not in PRESETS:
         _fail(path, "dataset.preset", f"unknown preset {ds.get('preset')!r} (presets: {', '.join(PRESETS)})")
@@ -218,7 +221,7 @@ def load_suite(spec: str) -> Suite:
         if k in ev and (not isinstance(ev[k], int) or isinstance(ev[k], bool) or ev[k] < 0):
             _fail(path, f"evaluation.{k}", "must be a non-negative integer")
 
-    from estimators.registry import available
+    from dsebench.estimators.registry import available
 
     known = available()
     ests = data["estimators"]
@@ -231,7 +234,8 @@ def load_suite(spec: str) -> Suite:
         if "name" not in e:
             _fail(path, f"{where}.name", "missing")
         params = e.get("params", {})
-        _check_params_table(path, where, e["name"], params, known)
+        sources: list = []
+        target = _check_params_table(path, where, e, params, known, sources)
         layouts = e.get("layouts")
         if layouts is not None:
             layouts = tuple(_list_of(path, f"{where}.layouts", layouts, str))
@@ -239,7 +243,8 @@ def load_suite(spec: str) -> Suite:
         if label in labels:
             _fail(path, f"{where}.label", f"label {label!r} is used twice")
         labels.add(label)
-        specs.append(EstimatorSpec(e["name"], label, params, layouts))
+        specs.append(EstimatorSpec(e["name"], label, params, layouts, target if target != e["name"] else "",
+                                   tuple(sources)))
 
     sw = data["sweep"]
     for k, why in RETIRED_KEYS.items():
@@ -270,7 +275,7 @@ def load_suite(spec: str) -> Suite:
     if any(s != "dsebench" for s in sweep["simulator"]) and 0.0 not in [float(m) for m in sweep["mismatch"]]:
         _fail(path, "sweep.simulator", "another simulator re-simulates the design case (mismatch 0), and "
               "sweep.mismatch does not list 0")
-    from estimators.events import LEVELS
+    from dsebench.estimators.events import LEVELS
 
     for i, e in enumerate(sweep["events"]):
         if e not in LEVELS:
@@ -281,8 +286,8 @@ def load_suite(spec: str) -> Suite:
     delay = ev.get("breaker_delay", 0)
     if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
         _fail(path, "evaluation.breaker_delay", f"breaker delay {delay!r} must be a whole number of frames >= 0")
-    from grid_models.dataset import preset_spec
-    from grid_models.io import load_case
+    from dsebench.grid_models.dataset import preset_spec
+    from dsebench.grid_models.io import load_case
 
     try:  # the layouts and the estimators' parameters are checked against the dataset's own case
         case = load_case(preset_spec(ds.get("preset", "paper")).case)
@@ -295,7 +300,7 @@ def load_suite(spec: str) -> Suite:
 
 
 def _check_layouts(path, layouts, specs, case):
-    from grid_models.layouts import resolve_layout
+    from dsebench.grid_models.layouts import resolve_layout
 
     for i, lay in enumerate(layouts):
         try:
@@ -310,16 +315,29 @@ def _check_layouts(path, layouts, specs, case):
                 _fail(path, f"estimators[{i}].layouts", str(exc))
 
 
-def _check_params_table(path, where, name, params, known):
-    """The estimator is known and every key of its ``params`` table is one of its
-    hyperparameters; an ensemble's member tables likewise."""
-    from estimators.registry import get_estimator_class
+def _check_params_table(path, where, table, params, known, sources) -> str:
+    """The estimator of ``table`` is known (a registered name, or a target that loads an
+    Estimator subclass) and every key of its ``params`` table is one of its hyperparameters; an
+    ensemble's member tables and a search's estimator likewise. Targets inside ``params`` are made
+    absolute in place, and each estimator file's hash added to ``sources``. Returns the resolved name."""
+    from dsebench.estimators.registry import get_estimator_class, is_file_target, resolve_target
 
-    if name not in known:
-        _fail(path, f"{where}.name", f"unknown estimator {name!r} (known: {', '.join(sorted(known))})")
+    name = table["name"]
+    if not isinstance(name, str):
+        _fail(path, f"{where}.name", f"must be a string, not {name!r}")
+    if name not in known and ":" not in name:
+        _fail(path, f"{where}.name", f"unknown estimator {name!r} (known: {', '.join(sorted(known))}; or a class "
+                                     "as 'path/to/file.py:ClassName', relative to the suite file, or 'module:ClassName')")
+    target = name if name in known else resolve_target(name, path.parent)
+    try:
+        cls = get_estimator_class(target, as_written=name)
+    except DsebenchError as exc:
+        _fail(path, f"{where}.name", str(exc))
+    if is_file_target(target):
+        sources.append(hashlib.sha256(Path(target.rpartition(":")[0]).read_bytes()).hexdigest())
     if not isinstance(params, dict):
         _fail(path, f"{where}.params", "must be a table")
-    allowed = get_estimator_class(name)._param_names()
+    allowed = cls._param_names()
     for k in params:
         if k not in allowed:
             _fail(path, f"{where}.params.{k}", f"{name} has no hyperparameter {k!r} (it has: {', '.join(allowed)})")
@@ -332,7 +350,7 @@ def _check_params_table(path, where, name, params, known):
             _check_keys(path, member, m, {"name", "params"})
             if "name" not in m:
                 _fail(path, f"{member}.name", "missing")
-            _check_params_table(path, member, m["name"], m.get("params", {}), known)
+            m["name"] = _check_params_table(path, member, m, m.get("params", {}), known, sources)
     if name == "tuned":
         inner = params.get("estimator")
         where_inner = f"{where}.params.estimator"
@@ -343,15 +361,14 @@ def _check_params_table(path, where, name, params, known):
             _fail(path, f"{where_inner}.name", "missing")
         if inner["name"] in ("tuned", "ensemble"):
             _fail(path, f"{where_inner}.name", f"a search over {inner['name']!r} is not supported")
-        _check_params_table(path, where_inner, inner["name"], inner.get("params", {}), known)
+        inner["name"] = _check_params_table(path, where_inner, inner, inner.get("params", {}), known, sources)
+    return target
 
 
 def _check_estimator_params(path, suite, case):
     """Build each estimator as its first cell will and check its hyperparameters' values, so that
     a wrong value fails now, naming the key, and not in every cell once the dataset is built."""
-    from estimators.base import InvalidParameter
-
-    from .runner import build_estimator
+    from dsebench.estimators.base import InvalidParameter
 
     cells = suite.cells()
     for i, spec in enumerate(suite.estimators):
@@ -364,3 +381,37 @@ def _check_estimator_params(path, suite, case):
             _fail(path, f"estimators[{i}].params.{exc.param}", str(exc))
         except (ValueError, TypeError, DsebenchError) as exc:
             _fail(path, f"estimators[{i}].params", str(exc))
+
+
+def layout_buses(layout: str, case) -> list[int]:
+    from dsebench.grid_models.layouts import resolve_layout
+
+    if "+" in layout:  # an ensemble over clusters: the union of its members' layouts
+        buses: list[int] = []
+        for part in layout.split("+"):
+            buses += [b for b in resolve_layout(part, case) if b not in buses]
+        return buses
+    return resolve_layout(layout, case)
+
+
+def build_estimator(cell: Cell, case):
+    from dsebench.estimators.registry import make_estimator
+
+    spec = cell.estimator
+    params = dict(spec.params)
+    if spec.name == "ensemble":
+        members = params.pop("members", [])
+        if not members:
+            raise DsebenchError(f"ensemble {spec.label!r}: params.members is empty")
+        n = len(spec.layouts) if spec.layouts else len(members)
+        if len(members) == 1:
+            members = members * n
+        built = [make_estimator(m["name"], **m.get("params", {})) for m in members]
+        layouts = [layout_buses(lay, case) for lay in spec.layouts] if spec.layouts else None
+        return make_estimator("ensemble", members=built, layouts=layouts, **params)
+    if spec.name == "tuned":
+        inner = params.pop("estimator", None)
+        if not isinstance(inner, dict) or "name" not in inner:
+            raise DsebenchError(f"tuned {spec.label!r}: params.estimator must be a table {{name, params}}")
+        return make_estimator("tuned", estimator=make_estimator(inner["name"], **inner.get("params", {})), **params)
+    return make_estimator(spec.target or spec.name, **params)

@@ -30,7 +30,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.errors import DsebenchError
 
 TRAINING_DATA = "training_data"
 GRID_MODEL = "grid_model"
@@ -79,8 +79,8 @@ class Problem:
     ``variables``: names of the ``n_vars`` outputs, ``units`` theirs; ``dt``: frame period [s];
     ``noise_alpha``/``dropout``: the PMU noise level and frame-loss probability; ``noise_model``:
     a named PMU error model on top (``"c37.118"``: a compliant PMU's errors, see
-    :mod:`grid_models.pmu`; None: none); ``grid``: the design model, a
-    :class:`grid_models.dynamics.GridModel` (for estimators that need it, else None).
+    :mod:`dsebench.grid_models.pmu`; None: none); ``grid``: the design model, a
+    :class:`dsebench.grid_models.dynamics.GridModel` (for estimators that need it, else None).
     """
 
     layout: tuple
@@ -130,7 +130,7 @@ class Trajectories:
 
     Each of the n rows is one scenario; estimators must never build a lag window across rows.
     ``events`` optionally carries what the estimator is told of each row's events (an
-    :class:`estimators.events.EventInfo`); never the true scenario.
+    :class:`dsebench.estimators.events.EventInfo`); never the true scenario.
     """
 
     Z: np.ndarray
@@ -143,13 +143,30 @@ class Trajectories:
                                 f"{self.Z.shape} and {self.X.shape}")
 
 
+@dataclass
+class StreamEstimates:
+    """What :meth:`Estimator.run_streams` returns: the estimates and what failed, per stream.
+
+    ``X``: (n, T, n_vars) estimates (NaN where an estimator gave none: after a divergence);
+    ``failures``: one list per stream of its failures, each a dict with ``kind`` ("diverged"),
+    ``t`` [s] and ``reason``. The failures travel with the estimates: nothing is kept on the
+    estimator, so one fitted estimator scores any number of worlds without a reset."""
+
+    X: np.ndarray
+    failures: list
+
+
 class Estimator(abc.ABC):
     """Base class of every dynamic state estimator. Subclass it to add one.
 
     Subclasses declare ``name`` and ``needs`` (a subset of {"training_data", "grid_model"}),
     take their hyperparameters as explicit keyword arguments of ``__init__`` and store them
     unchanged as attributes of the same name, and implement ``_fit``, ``init_state`` and
-    ``step``. Fitted attributes end with an underscore (``basis_``), as in scikit-learn.
+    ``step`` (required), and ``_fitted_arrays``/``_restore`` for ``save``/``load`` (required as
+    soon as ``_fit`` sets a fitted attribute: the contract suite checks the round trip). Fitted
+    attributes end with an underscore (``basis_``), as in scikit-learn. ``fit`` itself is not
+    overridden (a class that defines it is refused): it checks the parameters and the data,
+    records ``problem_`` and ``seed_``, then calls ``_fit``.
     """
 
     name: ClassVar[str] = "estimator"
@@ -159,9 +176,15 @@ class Estimator(abc.ABC):
     uses_measurements: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs):
-        """Guard every subclass's streaming methods: before fit they raise NotFittedError."""
+        """Refuse a subclass that overrides ``fit`` (its ``problem_`` would never be set, and every
+        later call would fail with NotFittedError without saying why); guard every subclass's
+        streaming methods: before fit they raise NotFittedError."""
         super().__init_subclass__(**kwargs)
-        for meth in ("init_state", "step", "estimate", "estimate_many"):
+        if "fit" in cls.__dict__:
+            raise TypeError(f"{cls.__qualname__} overrides fit(): override _fit(self, problem, train, val, seed) "
+                            "instead. Estimator.fit checks the hyperparameters and the data, records problem_ and "
+                            "seed_, then calls _fit, and returns self")
+        for meth in ("init_state", "step", "estimate", "estimate_many", "run_streams"):
             fn = cls.__dict__.get(meth)
             if fn is not None and not getattr(fn, "_fit_guarded", False):
                 setattr(cls, meth, _guarded(fn))
@@ -245,7 +268,7 @@ class Estimator(abc.ABC):
     # ---- streaming -------------------------------------------------------------------------------
     @abc.abstractmethod
     def init_state(self, events=None) -> Any:
-        """The state before the first frame. ``events`` (an :class:`estimators.events.EventInfo`, or
+        """The state before the first frame. ``events`` (an :class:`dsebench.estimators.events.EventInfo`, or
         None) is all the estimator is told about the scenario: its configuration and, by the cell's
         event level, the fault (``oracle``), the breaker operations (``breakers``) or nothing."""
 
@@ -253,29 +276,45 @@ class Estimator(abc.ABC):
     def step(self, state, z_t: np.ndarray) -> tuple[Any, np.ndarray]:
         """Consume one frame ``z_t`` (3k,) (NaN allowed); return (new state, x_hat (n_vars,))."""
 
-    def estimate(self, Z: np.ndarray, events=None) -> np.ndarray:
-        """Estimate a stream: ``Z`` (T, 3k) -> (T, n_vars). Default: loop ``step``."""
-        self.check_fitted()
+    def _loop(self, Z, events):
+        """(estimates (T, n_vars), final state) of ``step`` looped over one stream."""
         Z = np.asarray(Z, dtype=float)
         state = self.init_state(events)
         out = np.empty((Z.shape[0], self.problem_.n_vars))
         for t in range(Z.shape[0]):
             state, out[t] = self.step(state, Z[t])
-        return out
+        return out, state
+
+    def estimate(self, Z: np.ndarray, events=None) -> np.ndarray:
+        """Estimate a stream: ``Z`` (T, 3k) -> (T, n_vars). Default: loop ``step``."""
+        self.check_fitted()
+        return self._loop(Z, events)[0]
 
     def estimate_many(self, Z: np.ndarray, events=None) -> np.ndarray:
         """Several independent streams: ``Z`` (n, T, 3k) -> (n, T, n_vars); ``events`` one per stream."""
         events = events if events is not None else [None] * len(Z)
         return np.stack([self.estimate(z, e) for z, e in zip(Z, events)])
 
-    def failures(self) -> list[dict]:
-        """Failures recorded during the ``estimate`` calls since fit (divergences), if any."""
+    def stream_failures(self, state) -> list[dict]:
+        """The failures that a stream's state carries after its last ``step`` (dicts with ``kind``,
+        ``t`` [s] and ``reason``). Default: none. An estimator that can fail (a filter that
+        diverges) keeps them in its per-stream state and overrides this; nothing is kept on the
+        estimator itself."""
         return []
 
-    def reset_failures(self) -> None:
-        """Forget the recorded failures (the harness scores one fitted estimator in several worlds)."""
-        if hasattr(self, "failures_"):
-            self.failures_ = []
+    def run_streams(self, Z: np.ndarray, events=None) -> StreamEstimates:
+        """What the harness scores: the estimates of ``estimate_many`` and each stream's failures.
+        Default: ``estimate_many`` where ``stream_failures`` is not overridden (nothing can fail),
+        else the ``step`` loop of each stream, with its final state's failures."""
+        events = events if events is not None else [None] * len(Z)
+        if type(self).stream_failures is Estimator.stream_failures:
+            return StreamEstimates(self.estimate_many(Z, events), [[] for _ in range(len(Z))])
+        outs, failures = [], []
+        for z, e in zip(Z, events):
+            out, state = self._loop(z, e)
+            outs.append(out)
+            failures.append(list(self.stream_failures(state)))
+        return StreamEstimates(np.stack(outs), failures)
 
     def fit_info(self) -> dict:
         """Facts about the fit for the results table (the chosen configuration, the SVD rank, a
@@ -335,6 +374,48 @@ class Estimator(abc.ABC):
             arrays = {k: z[k] for k in z.files}
         est._restore(arrays, d)
         return est
+
+
+class Resumable(abc.ABC):
+    """The resumable-training protocol: a fit that runs in stages, which the successive-halving
+    search (:mod:`dsebench.estimators.tuned`) trains to a small budget, keeps the better share of
+    and continues. Mix it into an :class:`Estimator` to claim it; the contract suite then checks
+    that starting, training to a budget in two stages and finishing equals one fit to that budget.
+
+    ``budget_param`` names the hyperparameter that ``train_more`` counts in (SHRED's ``epochs``)."""
+
+    budget_param: ClassVar[str] = "epochs"
+
+    @abc.abstractmethod
+    def resumable(self) -> bool:
+        """Whether, with these hyperparameters, training in stages gives what one fit gives (SHRED:
+        not under the cosine schedule, whose rate depends on the total budget)."""
+
+    @abc.abstractmethod
+    def start_training(self, problem: Problem, train: Trajectories, val: Trajectories | None = None, *,
+                       seed: int = 0):
+        """Check the hyperparameters and data as ``fit`` does and begin a run; return self."""
+
+    @abc.abstractmethod
+    def train_more(self, until: int) -> float:
+        """Train until ``until`` units of ``budget_param`` have run in all (or early stopping ends
+        the run); return the best validation score so far (lower is better)."""
+
+    @abc.abstractmethod
+    def training_stopped(self) -> bool:
+        """Early stopping ended the run: more budget would change nothing."""
+
+    @abc.abstractmethod
+    def in_training(self) -> bool:
+        """A run was started and neither finished nor abandoned."""
+
+    @abc.abstractmethod
+    def finish_training(self):
+        """Keep the run's best state and free its training data: the estimator is fitted; return self."""
+
+    @abc.abstractmethod
+    def abandon_training(self) -> None:
+        """Free an unfinished run's training data without keeping anything (a search's losers)."""
 
 
 def _guarded(fn):

@@ -3,8 +3,8 @@
 - :class:`Mean`: the training mean of the state, whatever the PMUs say. The metric's zero
   point: what knowing nothing scores.
 - :class:`Linear`: SHRED's linear twin. The same lag window of L frames (thinned by a stride),
-  the same input standardisation, NaN handling and padding (:mod:`estimators.lagwindow`), the
-  same SVD basis of the state (:mod:`estimators.svd`), and ridge regression in place of the
+  the same input standardisation, NaN handling and padding (:mod:`dsebench.estimators.lagwindow`), the
+  same SVD basis of the state (:mod:`dsebench.estimators.svd`), and ridge regression in place of the
   LSTM and the decoder MLP. Fitted in closed form; the ridge strength (and eta, if given a list)
   chosen on the validation split.
 """

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.errors import DsebenchError
 
-from .base import DEFAULT_PRECISION, Estimator, InvalidParameter
+from .base import DEFAULT_PRECISION, Estimator, InvalidParameter, StreamEstimates
 
 
 class Ensemble(Estimator):
@@ -97,12 +97,13 @@ class Ensemble(Estimator):
         return np.mean([m.estimate_many(Z[:, :, idx], events)
                         for m, idx in zip(self.fitted_members_, self.channel_index_)], axis=0)
 
-    def failures(self):
-        return [f for m in getattr(self, "fitted_members_", []) for f in m.failures()]
-
-    def reset_failures(self):
-        for m in getattr(self, "fitted_members_", []):
-            m.reset_failures()
+    def run_streams(self, Z, events=None):
+        """The members' mean, and each stream's failures of every member."""
+        self.check_fitted()
+        Z = np.asarray(Z, dtype=float)
+        runs = [m.run_streams(Z[:, :, idx], events) for m, idx in zip(self.fitted_members_, self.channel_index_)]
+        return StreamEstimates(np.mean([r.X for r in runs], axis=0),
+                               [[f for r in runs for f in r.failures[i]] for i in range(len(Z))])
 
     def fit_info(self):
         """The members' training precisions ("fp32", "bf16"; "+"-joined where they differ)."""

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from grid_models.dynamics import Topology
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.dynamics import Topology
+from dsebench.grid_models.errors import DsebenchError
 
 LEVELS = ("oracle", "breakers", "none")
 
@@ -60,7 +60,7 @@ class EventInfo:
 
     @classmethod
     def from_scenario(cls, scenario, level: str = "oracle", *, delay_frames: int = 0, dt: float = 0.02) -> "EventInfo":
-        """What an estimator is told of ``scenario`` (a :class:`grid_models.simulate.Scenario`) at ``level``.
+        """What an estimator is told of ``scenario`` (a :class:`dsebench.grid_models.simulate.Scenario`) at ``level``.
 
         ``delay_frames``: the breaker telemetry arrives this many frames (of ``dt`` s) late
         (``breakers`` level only)."""

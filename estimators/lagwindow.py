@@ -16,7 +16,7 @@ import numpy as np
 
 def mean_l2rel(X: np.ndarray, X_hat: np.ndarray) -> float:
     """The benchmark's score, 100 * ||x_j - x_hat_j|| / ||x_j|| averaged over the variables j
-    (X, X_hat: (samples, n_vars) in physical units), as ``bench.metrics`` computes it (a test keeps
+    (X, X_hat: (samples, n_vars) in physical units), as ``dsebench.bench.metrics`` computes it (a test keeps
     the two equal); for model selection on the validation split. Variables that are 0 throughout
     (no relative error exists) are left out."""
     norm = np.sqrt(np.sum(X**2, axis=0))

@@ -5,7 +5,7 @@ The linearised observability matrix over a horizon of N frames,
     O = [H; H F; H F^2; ...; H F^(N-1)],
 
 with F the frame-to-frame transition Jacobian and H the measurement Jacobian of the filter
-(see :mod:`estimators.kalman`), both made dimensionless: states divided by their typical
+(see :mod:`dsebench.estimators.kalman`), both made dimensionless: states divided by their typical
 excursion (``P0_BASE``, the filter's initial uncertainty) and measurements by their noise
 standard deviation. The horizon is 1 s (N = 50 frames at 50 frames/s): long enough for the
 electromechanical dynamics to show, short enough that decaying modes do not swamp the
@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from grid_models.dynamics import GridModel
-from grid_models.perturb import perturb_case
+from dsebench.grid_models.dynamics import GridModel
+from dsebench.grid_models.perturb import perturb_case
+
+from .grid_process import P0_BASE, R_FLOOR, GridProcess
 
 RANK_TOL = 1e-10
 WEAK_COND = 1e8
@@ -38,7 +40,6 @@ def perturbed_model(model: GridModel, error: float, seed: int) -> GridModel:
 def analyse(model: GridModel, layout, *, dt: float = 0.02, substeps: int = 2, pmu_tf: float = 0.05,
             r_std=None, horizon_s: float = 1.0) -> dict:
     """Rank, condition number and verdict of the layout's observability; see the module docstring."""
-    from .kalman import P0_BASE, R_FLOOR, GridProcess
 
     proc = GridProcess(model, layout, dt, substeps, pmu_tf)
     y = proc.y0()

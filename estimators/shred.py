@@ -5,7 +5,7 @@ As in the paper (Pomarico, Berizzi, Kutz) and the original SHRED (Williams, Zahn
 - the full state, standardised with training-split statistics, is compressed by the SVD of
   the training snapshot matrix (computed through the 177 x 177 Gram matrix), keeping the
   smallest rank r whose cumulative energy (sum of squared singular values) reaches ``energy``
-  (:mod:`estimators.svd`, shared with the linear baseline and the SVD floor);
+  (:mod:`dsebench.estimators.svd`, shared with the linear baseline and the SVD floor);
 - SHRED: an LSTM (``num_layers`` x ``hidden_size``) reads the last ``lags`` PMU frames; its last
   hidden state goes through a shallow decoder MLP (``decoder_sizes``, ReLU, dropout) to the r
   SVD coefficients; the SVD basis maps them back to the full state;
@@ -16,7 +16,7 @@ scenarios: windows are cut per scenario, and the first ``lags - 1`` frames of a 
 padded with its first frame (the pre-fault steady state), which is causal. A missing
 measurement (NaN, a PMU dropout) is replaced by the channel's last valid value in that stream
 (zero-order hold; the training mean before any valid value), in training and in streaming
-(:mod:`estimators.lagwindow`, shared with the linear baseline).
+(:mod:`dsebench.estimators.lagwindow`, shared with the linear baseline).
 
 Training: Adam(W), shuffled mini-batches of windows (a seeded random ``window_fraction`` of all
 training windows is drawn anew each epoch), early stopping on the validation loss, and the
@@ -26,7 +26,7 @@ reference to the live tensors), in bfloat16 autocast where
 the device computes it natively (inference is float32). Deterministic on CPU for a given seed
 and thread count. Uses a GPU when one is present (``device="auto"``). A fit can also run in
 stages (``start_training``, ``train_more``, ``finish_training``: the successive-halving search of
-:mod:`estimators.tuned`), which under the constant learning rate gives the same weights bit for
+:mod:`dsebench.estimators.tuned`), which under the constant learning rate gives the same weights bit for
 bit as one fit to the final number of epochs.
 """
 
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import TRAINING_DATA, Estimator, InvalidParameter, check_rules, in_range
+from .base import TRAINING_DATA, Estimator, InvalidParameter, Resumable, check_rules, in_range
 from .lagwindow import advance_window, hold_fill, input_scaler, mean_l2rel, pad_with_first
 from .svd import fit_basis, svd_rank  # noqa: F401  (svd_rank: re-exported, tests import it from here)
 from .window_kernel import WindowKernel
@@ -127,7 +127,7 @@ def _window_kernel(net) -> WindowKernel:
     return WindowKernel(net.lstm if net.recurrent else None, linears)
 
 
-class SHRED(Estimator):
+class SHRED(Estimator, Resumable):
     """SHallow REcurrent Decoder: LSTM over the last ``lags`` frames + shallow decoder to SVD coefficients.
 
     Parameters (all stored as given): ``lags`` L; ``hidden_size``, ``num_layers`` of the LSTM;
@@ -250,7 +250,7 @@ class SHRED(Estimator):
     # ---- training in stages (the tuning search's budget rungs) -------------------------------
     def start_training(self, problem, train, val=None, *, seed: int = 0) -> "SHRED":
         """Begin a fit that :meth:`train_more` continues and :meth:`finish_training` ends: the
-        successive-halving search (``estimators.tuned``) trains its candidates to a small budget,
+        successive-halving search (``dsebench.estimators.tuned``) trains its candidates to a small budget,
         keeps the better half and continues those. With the constant learning-rate schedule,
         starting, training to ``e1`` epochs, then to ``e2``, and finishing gives exactly what
         ``fit`` with ``epochs = e2`` gives (the same windows, steps and early stopping)."""
@@ -279,6 +279,12 @@ class SHRED(Estimator):
     def training_stopped(self) -> bool:
         """Early stopping ended the run: more epochs would change nothing."""
         return self._training.stopped
+
+    def in_training(self) -> bool:
+        return "_training" in self.__dict__
+
+    def abandon_training(self) -> None:
+        self.__dict__.pop("_training", None)  # its tensors and optimiser go now, not at the next collection
 
     def fit_info(self):
         return {"svd_rank": int(self.rank_), "epochs_run": int(len(self.history_)),

@@ -1,11 +1,11 @@
 """The estimator contract suite, public: every built-in passes it, and a plugin author runs it.
 
-    from estimators.testing import check_estimator
+    from dsebench.estimators.testing import check_estimator
     check_estimator(MyEstimator())            # raises AssertionError naming the broken rule
 
 or, in pytest, one test per (estimator, check)::
 
-    from estimators.testing import parametrize_with_checks
+    from dsebench.estimators.testing import parametrize_with_checks
 
     @parametrize_with_checks([MyEstimator(), MyEstimator(alpha=2)])
     def test_contract(estimator, check):
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import Estimator, NotFittedError, Problem, Trajectories
+from .base import Estimator, NotFittedError, Problem, Resumable, StreamEstimates, Trajectories
 
 
 @dataclass
@@ -39,10 +39,10 @@ class CheckData:
 @functools.lru_cache(maxsize=1)
 def check_data() -> CheckData:
     """A tiny, real problem: 10 scenarios of 2 s (fault at 0.4 s), PMUs at buses 16 and 39."""
-    from grid_models.dynamics import Fault, GridModel
-    from grid_models.io import load_case
-    from grid_models.pmu import channel_names, measure
-    from grid_models.simulate import Scenario, simulate, variable_table
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.pmu import channel_names, measure
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
     from .events import EventInfo
 
@@ -150,6 +150,44 @@ def check_step_loop_equals_estimate(est, data):
     assert np.max(np.abs(many[0] - batch) / scale) < 1e-5, "estimate_many differs from estimate"
 
 
+def check_run_streams(est, data):
+    """run_streams, what the harness scores, gives estimate_many's estimates and one list of failures
+    per stream (dicts with kind, t, reason), and keeps nothing on the estimator: no attribute
+    appears or changes, so a fitted estimator scores any number of worlds without a reset."""
+    e = _fit(est, data)
+    before = {k: repr(v) for k, v in vars(e).items()}
+    run = e.run_streams(data.test.Z, data.test.events)
+    assert isinstance(run, StreamEstimates), f"run_streams returned {type(run).__name__}, not StreamEstimates"
+    many = e.estimate_many(data.test.Z, data.test.events)
+    scale = np.abs(many).max(axis=(0, 1)) + 1e-9
+    assert run.X.shape == many.shape and np.max(np.abs(run.X - many) / scale) < 1e-5, \
+        "run_streams differs from estimate_many"
+    assert len(run.failures) == len(data.test.Z) and all(isinstance(f, list) for f in run.failures), \
+        "run_streams must give one list of failures per stream"
+    assert all({"kind", "t", "reason"} <= set(f) for fs in run.failures for f in fs), \
+        "a failure must name its kind, time t and reason"
+    assert set(vars(e)) == set(before), "run_streams set attributes on the estimator"
+
+
+def check_resumable_equals_one_fit(est, data):
+    """An estimator that claims the Resumable protocol (and is resumable with these hyperparameters):
+    starting, training to half its budget, then to all of it, and finishing gives what one fit gives."""
+    if not isinstance(est, Resumable) or not est.clone().resumable():
+        return
+    budget = getattr(est, est.budget_param)
+    z, sc = _stream(data)
+    one = _fit(est, data, seed=2).estimate(z, sc)
+    staged = est.clone()
+    assert staged.start_training(data.problem, data.train, data.val, seed=2) is staged, "start_training must return self"
+    assert staged.in_training()
+    staged.train_more(max(1, budget // 2))
+    staged.train_more(budget)
+    assert staged.finish_training() is staged, "finish_training must return self"
+    assert not staged.in_training() and staged.is_fitted()
+    assert np.allclose(staged.estimate(z, sc), one, rtol=1e-9, atol=1e-12), \
+        f"training to {budget} {est.budget_param} in two stages differs from one fit"
+
+
 def check_refit_replaces_the_fit(est, data):
     """A second fit, on other data, leaves nothing of the first (weights, scalers, a cached
     inference kernel): its step loop equals that of a fresh fit with the same data and seed."""
@@ -221,6 +259,8 @@ CHECKS = (
     check_not_fitted_error,
     check_output_shape_dtype_finite,
     check_step_loop_equals_estimate,
+    check_run_streams,
+    check_resumable_equals_one_fit,
     check_refit_replaces_the_fit,
     check_same_seed_same_output,
     check_causal,
@@ -239,7 +279,7 @@ def _bind(check):
 
 def check_estimator(est: Estimator) -> None:
     """Run every contract check on ``est`` (unfitted); raise AssertionError naming the first failure."""
-    assert isinstance(est, Estimator), f"{est!r} is not an estimators.base.Estimator"
+    assert isinstance(est, Estimator), f"{est!r} is not a dsebench.estimators.base.Estimator"
     data = check_data()
     for check in CHECKS:
         try:

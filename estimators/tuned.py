@@ -6,7 +6,7 @@ each is fitted once and the best on validation kept. With a ``budget`` ({name: r
 inner loop of Hyperband): all candidates are trained to the first rung, the better
 ``keep`` share of them (by the validation score) continues to the next, and so on; the best at
 the last rung wins. Candidates that can train in stages (SHRED and SDN under the constant
-learning-rate schedule: :meth:`estimators.shred.SHRED.start_training`) continue where they
+learning-rate schedule: :meth:`dsebench.estimators.shred.SHRED.start_training`) continue where they
 stopped, which gives exactly the fit a fresh run to that rung would; others are refitted with
 the rung's value. A candidate that early stopping ended stays at its score.
 
@@ -25,9 +25,9 @@ import time
 
 import numpy as np
 
-from grid_models.errors import DsebenchError
+from dsebench.grid_models.errors import DsebenchError
 
-from .base import Estimator, InvalidParameter
+from .base import Estimator, InvalidParameter, Resumable
 from .lagwindow import mean_l2rel
 
 
@@ -126,14 +126,18 @@ class Tuned(Estimator):
                 search.append({"params": params, "val_l2rel": float(c["score"])})
             if r < len(rungs) - 1:  # successive halving: the better share goes on
                 alive.sort(key=lambda c: c["score"])
-                alive = alive[:max(1, math.ceil(self.keep * len(alive)))]
+                n_keep = max(1, math.ceil(self.keep * len(alive)))
+                for c in alive[n_keep:]:  # the cut candidates' training data go now
+                    if isinstance(c["est"], Resumable):
+                        c["est"].abandon_training()
+                alive = alive[:n_keep]
         best = min(alive, key=lambda c: c["score"])
         est = best["est"]
-        if hasattr(est, "_training"):
+        if isinstance(est, Resumable) and est.in_training():
             est.finish_training()
-        for c in alive:  # the other finalists' training tensors go now, not at the next collection
-            if c is not best and hasattr(c["est"], "_training"):
-                c["est"].__dict__.pop("_training", None)
+        for c in alive:  # the other finalists' training data go now, not at the next collection
+            if c is not best and isinstance(c["est"], Resumable):
+                c["est"].abandon_training()
         self.best_ = est
         self.best_params_ = dict(best["reached"])
         self.search_ = search
@@ -142,7 +146,7 @@ class Tuned(Estimator):
     def _train(self, c, params, problem, train, val, seed, name, rung):
         """(validation score, stopped, estimator) of candidate ``c`` trained to ``params``."""
         est = c["est"]
-        staged = (name is not None and hasattr(self.estimator, "start_training")
+        staged = (name is not None and isinstance(self.estimator, Resumable) and name == self.estimator.budget_param
                   and self.estimator.clone().set_params(**params).resumable())
         if staged:
             if est is None:  # the run's total budget: the last rung (what a fresh fit would be given)
@@ -174,12 +178,9 @@ class Tuned(Estimator):
         self.check_fitted()
         return self.best_.estimate_many(Z, events)
 
-    def failures(self):
-        return self.best_.failures() if hasattr(self, "best_") else []
-
-    def reset_failures(self):
-        if hasattr(self, "best_"):
-            self.best_.reset_failures()
+    def run_streams(self, Z, events=None):
+        self.check_fitted()
+        return self.best_.run_streams(Z, events)
 
     def layout_diagnostics(self):
         return self.best_.layout_diagnostics()

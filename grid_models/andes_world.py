@@ -3,7 +3,7 @@
 Every other world comes from dsebench's own simulator, the one that made the training data and
 that the Kalman filters model. Here the same scenarios (configuration, fault, its place and
 impedance, clearing, duration) run in ANDES (Cui et al., https://github.com/CURENT/andes) on
-the case exactly as :func:`grid_models.export.export_psse` writes it, and its trajectories are
+the case exactly as :func:`dsebench.grid_models.export.export_psse` writes it, and its trajectories are
 mapped onto dsebench's variables.
 
 **ANDES runs in its own process, through its command line, and is never imported here.**
@@ -30,7 +30,7 @@ How a scenario is handed to ANDES (:func:`scenario_case`):
   Newton tolerance 1e-8, power flow to 1e-10; its constant-power loads converted to constant
   impedance at t = 0 (ANDES's default ``PQ.pq2z``), which is the design model's load.
 
-How its output is mapped (:func:`map_output`), per variable of :func:`grid_models.simulate.variable_table`:
+How its output is mapped (:func:`map_output`), per variable of :func:`dsebench.grid_models.simulate.variable_table`:
 
 - ``V``, ``theta``: ANDES's bus ``v`` and ``a`` (rad to degrees). Both simulators put 0 at the
   slack bus's power-flow angle in a frame rotating at nominal frequency, so the angles share one
@@ -47,7 +47,7 @@ How its output is mapped (:func:`map_output`), per variable of :func:`grid_model
   manifest's ``unmapped``, and left out of the score (never invented). ANDES converts a GENSAL to
   a GENROU (with X'q = Xq, the same q axis); its fluxes map as a GENROU's, except ``e1d``, which
   has no counterpart: a dsebench GENSAL has no ``psi1q``, and a variable the machine does not have
-  in :func:`~grid_models.simulate.variable_table` is skipped.
+  in :func:`~dsebench.grid_models.simulate.variable_table` is skipped.
 
 Frames: ANDES steps onto every event time and stores the state there before the event (the left
 limit, dsebench's convention for a sample at an event), then steps on from the event; its

@@ -2,7 +2,7 @@
 
 The order of each model's parameters is the order of the PSS/E DYR record
 (PSS/E 33 Program Application Guide, Vol. II). The simulator reads parameters
-by name from :class:`~grid_models.case.DynamicRecord.params`; the DYR parser and
+by name from :class:`~dsebench.grid_models.case.DynamicRecord.params`; the DYR parser and
 writer use the order declared here, so the two can never disagree.
 """
 

@@ -1,5 +1,5 @@
 """The dynamic model of a case: GENROU, GENSAL and GENCLS machines, IEEET1/IEEEX1 exciters (and SEXS,
-EXST1, ESST3A in :mod:`grid_models.controllers`), TGOV1 governors (and IEEEG1),
+EXST1, ESST3A in :mod:`dsebench.grid_models.controllers`), TGOV1 governors (and IEEEG1),
 constant-impedance (or ZIP) loads and an algebraic network, as batched numpy functions.
 
 This is the public model interface the simulator and the Kalman filters share.
@@ -24,7 +24,7 @@ block          meaning                                                 per
 ``p1``         governor valve position                                 governor
 ``x2``         reheater lag state                                      governor
 ``sexs_*``,    SEXS, EXST1, ESST3A and IEEEG1 states, one block set per
-``st1_*``,     model (:mod:`grid_models.controllers`), after the blocks
+``st1_*``,     model (:mod:`dsebench.grid_models.controllers`), after the blocks
 ``st3_*``,     above
 ``g1_*``
 =============  =====================================================  ========
@@ -195,7 +195,7 @@ class GridModel:
         (n_bus, 3) array of such fractions, one row per bus in the order of ``case.buses``
         Loads are constant impedance unless a ZIP split is given; the constant-power part
         turns into constant impedance below ``zip_vmin`` p.u. (as ANDES and PSS/E do). A per-bus
-        split (the mismatch worlds of :mod:`grid_models.worlds`) applies row b to the loads of
+        split (the mismatch worlds of :mod:`dsebench.grid_models.worlds`) applies row b to the loads of
         bus b; rows of buses without load are ignored. ``zip`` is then a tuple of per-bus tuples
         (so ``GridModel(case, load_model=model.zip)`` rebuilds it) and ``zip_bus`` the array.
     """

@@ -9,7 +9,7 @@ from the operator's own data); where the perturbed loads push a machine's power-
 output, so that the wrong model still has a valid steady state.
 
 ``perturb_grid(case, mismatch, entropy)`` makes the *true* grid of a mismatch world
-(:mod:`grid_models.worlds`): the grid a test trajectory comes from, which differs from the
+(:mod:`dsebench.grid_models.worlds`): the grid a test trajectory comes from, which differs from the
 nominal case that every estimator is given. Each factor is 1 + u, u ~ U[-m, m], drawn from
 ``np.random.default_rng(np.random.SeedSequence(entropy))``, in this order, generator by generator
 (``case.generators``), then load by load (``case.loads``):

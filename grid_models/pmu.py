@@ -2,7 +2,7 @@
 
 A PMU at a bus reports V (p.u.), theta (degrees, the synchronous frame of the simulator)
 and f (p.u. of the nominal frequency), the simulator's own bus quantities at the frame
-instants: f is the filtered derivative of theta (see :mod:`grid_models.simulate`).
+instants: f is the filtered derivative of theta (see :mod:`dsebench.grid_models.simulate`).
 Measurements are laid out ``[V_b1, theta_b1, f_b1, V_b2, ...]`` in layout order, shape
 ``(n, T, 3k)``.
 

@@ -2,7 +2,7 @@
 
 A dataset's trajectories come from the nominal case, the very model every estimator is given.
 A *world* re-simulates the scenarios of one split on grids whose parameters differ from the
-nominal case: for each scenario its own grid, drawn by :func:`grid_models.perturb.perturb_grid`
+nominal case: for each scenario its own grid, drawn by :func:`dsebench.grid_models.perturb.perturb_grid`
 at a mismatch level m (machine inertia, damping, reactances and time constants, exciter and
 governor gains and time constants, load powers and composition). The estimators still see only
 the nominal case; the test trajectories are the true grid's.
@@ -18,7 +18,7 @@ On disk, ``<dataset>/worlds/<split>-m<m:g>-s<seed>/`` (readable without dsebench
 
 - ``X.npy``: float32 (n, T, n_vars), the dataset's variable order, rows in ``index`` order;
 - ``grid_params.json``: the scenario ids, the number of draws of each, every drawn factor and
-  load share (enough to rebuild each grid with :func:`grid_models.perturb.apply_factors`) and
+  load share (enough to rebuild each grid with :func:`dsebench.grid_models.perturb.apply_factors`) and
   the redrawn attempts with their reasons;
 - ``manifest.json``: arguments, the dataset's content hash, shapes, the sha256 of every file and
   the world hash; written last, so its presence means the world is complete.
@@ -65,7 +65,7 @@ class WorldCorrupt(DsebenchError):
 class World:
     """The true-grid trajectories of one split: ``X`` (n, T, n_vars) float32, row i for dataset scenario ``index[i]``.
 
-    ``factors[i]`` is the grid of row i (as :func:`grid_models.perturb.perturb_grid` returns it);
+    ``factors[i]`` is the grid of row i (as :func:`dsebench.grid_models.perturb.perturb_grid` returns it);
     ``attempts[i]`` how many draws it took (1: the first was kept); ``n_redrawn`` the draws
     skipped over all rows; ``redraws`` each skipped draw with its reason.
     """

@@ -6,7 +6,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 
-from grid_models.io import load_case
+from dsebench.grid_models.io import load_case
 
 
 @pytest.fixture
@@ -14,9 +14,9 @@ def no_native_bf16(monkeypatch):
     """Play a CPU without native bfloat16 (no AVX512-BF16, no AMX: an AVX2 EPYC), whatever the host:
     SHRED's one capability check answers False, so "auto" trains in float32 and an explicit "bf16"
     is refused. A host with AMX would otherwise hide that path (issue 22)."""
-    import estimators.shred
+    import dsebench.estimators.shred
 
-    monkeypatch.setattr(estimators.shred, "_native_bf16", lambda device: False)
+    monkeypatch.setattr(dsebench.estimators.shred, "_native_bf16", lambda device: False)
 
 
 @pytest.fixture(scope="session")
@@ -57,9 +57,9 @@ def swings_as_andes(tmp_path):
     1e-4 rad) and, for each of ``gens``, speed deviations within 15 % (l2,rel). Returns ANDES's case."""
     import numpy as np
 
-    import grid_models.andes_world as aw
-    from grid_models.dynamics import Fault, GridModel
-    from grid_models.simulate import Scenario, simulate, variable_table
+    import dsebench.grid_models.andes_world as aw
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
     def check(case, gens, duration):
         base = aw.convert_case(case, tmp_path / "case")

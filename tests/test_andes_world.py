@@ -12,15 +12,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import bench.runner as runner
-import grid_models.andes_world as aw
-from bench.cli import main
-from bench.leaderboard import render, row_kind, world_name
-from bench.suite import SuiteError, load_suite
-from grid_models.dataset import build_dataset, preset_spec
-from grid_models.dynamics import Fault, GridModel
-from grid_models.io import load_case
-from grid_models.simulate import Scenario, simulate, variable_table
+import dsebench.bench.runner as runner
+import dsebench.grid_models.andes_world as aw
+from dsebench.bench.cli import main
+from dsebench.bench.leaderboard import render, row_kind, world_name
+from dsebench.bench.suite import SuiteError, load_suite
+from dsebench.grid_models.dataset import build_dataset, preset_spec
+from dsebench.grid_models.dynamics import Fault, GridModel
+from dsebench.grid_models.io import load_case
+from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
 HAVE_ANDES = shutil.which("andes") is not None
 needs_andes = pytest.mark.skipif(not HAVE_ANDES, reason="ANDES is not installed (pip install 'dsebench[andes]')")
@@ -152,7 +152,7 @@ def test_a_gensal_that_andes_turned_into_a_genrou_maps_without_psi1q():
     dsebench has, and skips the one it does not."""
     import dataclasses
 
-    from grid_models.case import DynamicRecord
+    from dsebench.grid_models.case import DynamicRecord
 
     case = load_case("ieee39")
     keys = ("Tdo_p", "Tdo_pp", "Tqo_pp", "H", "D", "Xd", "Xq", "Xd_p", "Xd_pp", "Xl", "S1", "S12")
@@ -344,7 +344,7 @@ def test_a_suite_scores_the_andes_world_beside_dsebench_with_the_gap_row(tmp_pat
 
 @needs_andes
 def test_andes_is_never_imported_into_dsebench():
-    code = ("import sys, bench.cli, bench.runner, grid_models.andes_world, estimators.registry; "
+    code = ("import sys, dsebench.bench.cli, dsebench.bench.runner, dsebench.grid_models.andes_world, dsebench.estimators.registry; "
             "print(any(m == 'andes' or m.startswith('andes.') for m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

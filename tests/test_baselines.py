@@ -4,17 +4,17 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.leaderboard import best_table, render, row_kind
-from bench.metrics import svd_floor, svd_projection
-from bench.suite import SuiteError, load_suite
-from estimators.base import InvalidParameter, Trajectories
-from estimators.baselines import Linear, Mean
-from estimators.lagwindow import mean_l2rel
-from estimators.shred import SDN, SHRED
-from estimators.svd import fit_basis
-from estimators.testing import check_data, parametrize_with_checks
-from estimators.tuned import Tuned
-from grid_models.errors import DsebenchError
+from dsebench.bench.leaderboard import best_table, render, row_kind
+from dsebench.bench.metrics import svd_floor, svd_projection
+from dsebench.bench.suite import SuiteError, load_suite
+from dsebench.estimators.base import InvalidParameter, Trajectories
+from dsebench.estimators.baselines import Linear, Mean
+from dsebench.estimators.lagwindow import mean_l2rel
+from dsebench.estimators.shred import SDN, SHRED
+from dsebench.estimators.svd import fit_basis
+from dsebench.estimators.testing import check_data, parametrize_with_checks
+from dsebench.estimators.tuned import Tuned
+from dsebench.grid_models.errors import DsebenchError
 
 SMALL = dict(window_fraction=0.3, patience=4, train_precision="fp32")
 
@@ -48,7 +48,7 @@ def test_linear_recovers_a_state_that_is_linear_in_the_window():
     tr = Trajectories(Z[:n_tr], X[:n_tr])
     va = Trajectories(Z[n_tr:n_tr + n_va], X[n_tr:n_tr + n_va])
     te = Trajectories(Z[n_tr + n_va:], X[n_tr + n_va:])
-    from estimators.base import Problem
+    from dsebench.estimators.base import Problem
 
     p = d.problem
     problem = Problem(p.layout, p.channels, tuple(f"x{i}" for i in range(7)), ("p.u.",) * 7, p.dt)
@@ -128,7 +128,7 @@ def test_the_floor_bounds_shred_on_its_basis():
     kinds = ["V"] * d.problem.n_vars
     floor = svd_floor(d.train.X, d.test.X, est.energy, d.problem.variables, kinds)
     assert floor["svd_rank"] == est.rank_
-    from bench.metrics import summary
+    from dsebench.bench.metrics import summary
 
     assert summary(d.test.X, X_hat, d.problem.variables, kinds)["l2rel"] >= floor["l2rel"]
 
@@ -222,7 +222,7 @@ def test_a_board_with_rows_from_two_commits_names_both():
 
 
 def test_a_rebuilt_board_lists_estimators_in_the_suites_order():
-    from bench.report import _in_suite_order
+    from dsebench.bench.report import _in_suite_order
 
     df = pd.DataFrame({"estimator": ["Mean", "SVD floor (η = 1)", "EKF", "Linear", "SHRED"]})
     assert _in_suite_order(df, "smoke")["estimator"].tolist() == ["SHRED", "EKF", "Linear", "Mean",

@@ -6,10 +6,10 @@ import re
 import pandas as pd
 import pytest
 
-import bench.runner as runner
-from bench.cli import main
-from bench.compare import compare, parse_rules, read_results, relative_change
-from bench.suite import SuiteError, load_suite, shipped_suites
+import dsebench.bench.runner as runner
+from dsebench.bench.cli import main
+from dsebench.bench.compare import compare, parse_rules, read_results, relative_change
+from dsebench.bench.suite import SuiteError, load_suite, shipped_suites
 
 TINY = """
 description = "tiny test suite"
@@ -173,7 +173,7 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
                 "obs_verdict", "env_commit", "env_version_torch", "seed", "dataset_hash", "l2rel_dx", "l2rel_theta",
                 "mismatch", "events", "world_hash", "train_precision"):
         assert col in df.columns
-    from estimators.shred import native_bf16
+    from dsebench.estimators.shred import native_bf16
 
     # the precision each cell trained in, beside code_version, and on the board's footer
     assert set(ok.loc[ok["estimator"] == "SDN", "train_precision"]) == {"bf16" if native_bf16() else "fp32"}
@@ -237,7 +237,7 @@ def test_explicit_bf16_without_native_bf16_stops_the_run_at_suite_load(tmp_path,
                                                                       params, key):
     suite = _suite(tmp_path, extra=f"[[estimators]]\n{params}\n")
     monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("no cell may run"))
-    monkeypatch.setattr("grid_models.dataset.build_dataset", lambda *a, **k: pytest.fail("nothing may be built"))
+    monkeypatch.setattr("dsebench.grid_models.dataset.build_dataset", lambda *a, **k: pytest.fail("nothing may be built"))
     out = tmp_path / "out"
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb")]) == 2
     err = capsys.readouterr().err

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grid_models.errors import CaseDataError, CaseFormatError, DsebenchError
-from grid_models.export import export_psse
-from grid_models.io import builtin_case_dir, load_case, read_dyr, read_matpower, read_raw
+from dsebench.grid_models.errors import CaseDataError, CaseFormatError, DsebenchError
+from dsebench.grid_models.export import export_psse
+from dsebench.grid_models.io import builtin_case_dir, load_case, read_dyr, read_matpower, read_raw
 
 CASE_DIR = builtin_case_dir("ieee39")
 

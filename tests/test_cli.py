@@ -6,14 +6,14 @@ import sys
 
 import pytest
 
-from bench.cli import build_parser, main
+from dsebench.bench.cli import build_parser, main
 
 SUBCOMMANDS = [[], ["grid"], ["grid", "info"], ["grid", "powerflow"], ["grid", "export"], ["list"], ["simulate"],
                ["dataset"], ["dataset", "build"], ["dataset", "info"]]
 
 
 def run(*args):
-    return subprocess.run([sys.executable, "-m", "bench.cli", *args], capture_output=True, text=True)
+    return subprocess.run([sys.executable, "-m", "dsebench.bench.cli", *args], capture_output=True, text=True)
 
 
 @pytest.mark.parametrize("cmd", SUBCOMMANDS, ids=lambda c: " ".join(c) or "top")
@@ -84,7 +84,7 @@ def test_export_then_run_elsewhere(tmp_path, capsys):
 )
 def test_user_errors_one_line_no_traceback(args, message, tmp_path):
     if "BADFILE" in args:
-        from grid_models.io import builtin_case_dir
+        from dsebench.grid_models.io import builtin_case_dir
 
         lines = (builtin_case_dir("ieee39") / "ieee39.raw").read_text().splitlines()
         lines[3] = lines[3].replace("345.0000", "x", 1)

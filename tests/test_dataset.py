@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import grid_models.dataset as dsmod
-from grid_models.dataset import DatasetCorrupt, build_dataset, load_dataset, preset_spec
-from grid_models.errors import DsebenchError
-from grid_models.pmu import PMUModel, channel_names, measure
+import dsebench.grid_models.dataset as dsmod
+from dsebench.grid_models.dataset import DatasetCorrupt, build_dataset, load_dataset, preset_spec
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.pmu import PMUModel, channel_names, measure
 
 
 @pytest.fixture(scope="module")

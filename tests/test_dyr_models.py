@@ -7,13 +7,13 @@ import shutil
 import numpy as np
 import pytest
 
-from grid_models.case import DynamicRecord
-from grid_models.controllers import ESST3A, EXST1, SEXS, fex
-from grid_models.dynamics import Fault, GridModel, Topology
-from grid_models.errors import CaseDataError
-from grid_models.io import load_case
-from grid_models.simulate import Scenario, simulate, variable_table
-from estimators.kalman import P0_BASE, Q_BASE, GridProcess
+from dsebench.grid_models.case import DynamicRecord
+from dsebench.grid_models.controllers import ESST3A, EXST1, SEXS, fex
+from dsebench.grid_models.dynamics import Fault, GridModel, Topology
+from dsebench.grid_models.errors import CaseDataError
+from dsebench.grid_models.io import load_case
+from dsebench.grid_models.simulate import Scenario, simulate, variable_table
+from dsebench.estimators.grid_process import P0_BASE, Q_BASE, GridProcess
 
 FAULT = Scenario(fault=Fault(branch="16-17", location=0.5, z_pu=1e-5), t_fault=0.3, t_clear=0.4)
 GROUP = {"GENROU": "machine", "IEEET1": "exciter", "TGOV1": "governor"}
@@ -451,11 +451,11 @@ def _every_model_case():
 def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
     """39 PMUs, the exact model, the fault told: the filters see the new models' states as well as
     IEEET1's and TGOV1's (l2,rel of the whole state, as the ieee39 test asks)."""
-    from bench.metrics import summary
-    from estimators.base import Problem
-    from estimators.events import EventInfo
-    from estimators.kalman import EKF, UKF
-    from grid_models.pmu import PMUModel, channel_names, measure
+    from dsebench.bench.metrics import summary
+    from dsebench.estimators.base import Problem
+    from dsebench.estimators.events import EventInfo
+    from dsebench.estimators.kalman import EKF, UKF
+    from dsebench.grid_models.pmu import PMUModel, channel_names, measure
 
     model = GridModel(_every_model_case())
     assert set(model.machine_models) == {"GENROU", "GENSAL", "GENCLS"}
@@ -468,17 +468,17 @@ def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
     problem = Problem(layout, tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
                       noise_alpha=0.01, grid=model)
     est = {"EKF": EKF, "UKF": UKF}[cls_name]().fit(problem)
-    X_hat = est.estimate(Z[0], EventInfo.from_scenario(FAULT, "oracle"))
-    s = summary(res.full_state()[:1], X_hat[None], names, [v["kind"] for v in vt])
-    assert s["coverage"] == 1.0 and not est.failures()
+    run = est.run_streams(Z[:1], [EventInfo.from_scenario(FAULT, "oracle")])
+    s = summary(res.full_state()[:1], run.X, names, [v["kind"] for v in vt])
+    assert s["coverage"] == 1.0 and run.failures == [[]]
     assert s["l2rel"] < 0.3, s
 
 
 def test_grouped_jacobian_equals_one_row_per_column():
     """The Kalman Jacobian perturbs the local states (speeds, controllers) a group at a time: on a
     case with every model, during a fault, it equals plain forward differences, one row per state."""
-    from estimators.events import EventInfo
-    from estimators.kalman import _wrap_rad
+    from dsebench.estimators.events import EventInfo
+    from dsebench.estimators.grid_process import _wrap_rad
 
     model = GridModel(_every_model_case())
     layout = (4, 16, 30, 39)

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from estimators import registry, window_kernel
-from estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
-from estimators.ensemble import Ensemble
-from estimators.kalman import EKF, UKF
-from estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, native_bf16, svd_rank
-from estimators.testing import check_data, check_estimator, parametrize_with_checks
+from dsebench.estimators import registry, window_kernel
+from dsebench.estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
+from dsebench.estimators.ensemble import Ensemble
+from dsebench.estimators.kalman import EKF, UKF
+from dsebench.estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, native_bf16, svd_rank
+from dsebench.estimators.testing import check_data, check_estimator, parametrize_with_checks
 
 FAST = dict(epochs=3, window_fraction=0.5, val_windows=0)
 
@@ -26,13 +26,80 @@ def test_builtin_contract(estimator, check):
     check(estimator)
 
 
-def test_worked_example_from_the_docs():
+def _doc_blocks():
     text = (Path(__file__).parents[1] / "docs" / "adding_an_estimator.md").read_text()
-    block = re.search(r"```python\n(.*?)```", text, re.S).group(1)
-    namespace = {}
-    exec(compile(block, "docs/adding_an_estimator.md", "exec"), namespace)  # runs check_estimator too
-    est = namespace["LeastSquaresDecoder"]().fit(check_data().problem, check_data().train)
-    assert est.estimate(check_data().test.Z[0]).shape == (101, 177)
+    return {lang: re.findall(rf"```{lang}\n(.*?)```", text, re.S) for lang in ("python", "toml", "sh")}
+
+
+def test_worked_example_from_the_docs(tmp_path, tmp_path_factory):
+    """The one-file estimator and its suite, written as the docs show them into an empty folder,
+    and the docs' command run there as a new user would: no packaging, no install of the file."""
+    import os
+    import subprocess
+
+    blocks = _doc_blocks()
+    (tmp_path / "lstsq_estimator.py").write_text(blocks["python"][0])
+    (tmp_path / "lstsq.toml").write_text(blocks["toml"][0])
+    command = blocks["sh"][0].strip()
+    assert command == "python lstsq_estimator.py && dsebench run lstsq.toml"
+    env = {**os.environ, "DSEBENCH_DATA": str(tmp_path_factory.getbasetemp() / "datasets")}
+    done = subprocess.run(["bash", "-c", command], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    board = (tmp_path / "leaderboards" / "lstsq.md").read_text()
+    assert "LSTSQ" in board and "Linear" in board
+    import pandas as pd
+
+    df = pd.read_parquet(tmp_path / "results" / "lstsq" / "results.parquet")
+    mine = df[df["estimator"] == "LSTSQ"]
+    assert len(mine) == 4 and (mine["status"] == "ok").all() and (mine["l2rel"] > 0).all()
+    assert set(mine["estimator_name"]) == {"lstsq_estimator.py:LeastSquaresDecoder"}
+
+
+def test_a_suite_names_an_estimator_by_file_or_module_and_errors_name_the_key(tmp_path):
+    from dsebench.bench.suite import SuiteError, load_suite
+
+    (tmp_path / "est").mkdir()
+    (tmp_path / "est" / "mine.py").write_text(_doc_blocks()["python"][0]
+                                              + "\nclass NotOne:\n    pass\n\nbroken = 1 / 1\n")
+    (tmp_path / "bad.py").write_text("raise RuntimeError('fails on import')\n")
+    base = _doc_blocks()["toml"][0].replace('name = "lstsq_estimator.py:LeastSquaresDecoder"', 'name = "{name}"')
+
+    def load(name, params=True):
+        p = tmp_path / "s.toml"
+        p.write_text(base.replace("{name}", name).replace("" if params else "params = { ridge = 1e-6 }\n", ""))
+        return load_suite(str(p))
+
+    spec = load("est/mine.py:LeastSquaresDecoder").estimators[0]
+    assert spec.target == f"{tmp_path / 'est' / 'mine.py'}:LeastSquaresDecoder" and len(spec.sources) == 1
+    assert load("dsebench.estimators.baselines:Mean", params=False).estimators[0].target == ""
+    for name, message in [("nothere.py:X", f"estimator 'nothere.py:X': file {tmp_path / 'nothere.py'} not found"),
+                          ("est/mine.py:Missing", "has no class 'Missing'"),
+                          ("est/mine.py:NotOne", "NotOne is not a subclass of dsebench.estimators.Estimator"),
+                          ("bad.py:X", "failed to import: RuntimeError: fails on import"),
+                          ("no_such_module:X", "failed to import: ModuleNotFoundError"),
+                          ("lstsq", "unknown estimator 'lstsq'")]:
+        with pytest.raises(SuiteError, match=re.escape("key 'estimators[0].name'")) as e:
+            load(name)
+        assert message in str(e.value), (name, str(e.value))
+    # a wrong hyperparameter of a file's class is named like a built-in's
+    p = tmp_path / "s.toml"
+    p.write_text(base.replace("{name}", "est/mine.py:LeastSquaresDecoder").replace("ridge = 1e-6", "ridge = -1"))
+    with pytest.raises(SuiteError, match=re.escape("key 'estimators[0].params.ridge'")):
+        load_suite(str(p))
+
+
+def test_a_class_that_overrides_fit_is_refused_with_what_to_override():
+    with pytest.raises(TypeError, match=re.escape("Mine overrides fit(): override _fit(self, problem, train, val, "
+                                                  "seed) instead")):
+        class Mine(Estimator):
+            def fit(self, problem, train=None, val=None, *, seed=0):
+                return self
+
+            def init_state(self, events=None):
+                return None
+
+            def step(self, state, z_t):
+                return state, z_t
 
 
 def test_contract_catches_a_broken_estimator():
@@ -125,7 +192,7 @@ def test_auto_precision_trains_in_float32_without_native_bf16(no_native_bf16):
 def test_explicit_bf16_is_refused_before_training_without_native_bf16(cls, no_native_bf16, monkeypatch):
     d = check_data()
     est = cls(**FAST, train_precision="bf16")
-    monkeypatch.setattr("estimators.shred._Training.__init__", lambda *a: pytest.fail("no training may start"))
+    monkeypatch.setattr("dsebench.estimators.shred._Training.__init__", lambda *a: pytest.fail("no training may start"))
     for call in (est.check_params, lambda: est.fit(d.problem, d.train, d.val),
                  lambda: est.start_training(d.problem, d.train, d.val)):
         with pytest.raises(InvalidParameter, match="train_precision = 'bf16' needs native bfloat16, and this CPU "
@@ -171,7 +238,7 @@ def test_check_params_names_the_hyperparameter(est, param):
 
 
 def test_selection_score_is_the_benchmark_metric():
-    from bench.metrics import summary
+    from dsebench.bench.metrics import summary
 
     d = check_data()
     X = d.test.X
@@ -252,7 +319,7 @@ def test_window_kernel_equals_the_torch_network(layers, sizes, recurrent):
     LSTM gates saturate and whose decoder ReLUs cut (weights scaled up from torch's init)."""
     import torch
 
-    from estimators.shred import _build_net, _window_kernel
+    from dsebench.estimators.shred import _build_net, _window_kernel
 
     torch.manual_seed(0)
     lags, n_in = 7, 9
@@ -283,7 +350,7 @@ def test_registry_lists_builtins_and_plugins(monkeypatch):
         def __init__(self, name, value):
             self.name, self.value, self.dist = name, value, None
 
-    monkeypatch.setattr(registry, "entry_points", lambda group: [EP("lstsq", "estimators.shred:SDN"),
+    monkeypatch.setattr(registry, "entry_points", lambda group: [EP("lstsq", "dsebench.estimators.shred:SDN"),
                                                                  EP("broken", "no_such_module:X"),
                                                                  EP("shred", "no_such_module:Y")])
     entries = {e.name: e for e in registry.check_all()}

@@ -10,11 +10,11 @@ import shutil
 import numpy as np
 import pytest
 
-from grid_models.case import DynamicRecord
-from grid_models.dynamics import Fault, GridModel
-from grid_models.errors import CaseDataError
-from grid_models.io import load_case
-from grid_models.simulate import Scenario, simulate, variable_table
+from dsebench.grid_models.case import DynamicRecord
+from dsebench.grid_models.dynamics import Fault, GridModel
+from dsebench.grid_models.errors import CaseDataError
+from dsebench.grid_models.io import load_case
+from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
 CLASSICAL = {"G03": 0.3, "G06": 0.25, "G08": 0.28}  # machine: X'd on its base (the RAW's ZX)
 
@@ -62,7 +62,7 @@ def test_the_operating_point_is_an_equilibrium_and_the_classical_emf_sits_behind
     s = v * np.conj(i_m) * model.mbase_ratio[k] * case.base_mva
     g = next(x for x in case.generators if x.name == "G06")
     # the power flow's P and Q of the machine come out of E' behind X'd
-    from grid_models.powerflow import run_powerflow
+    from dsebench.grid_models.powerflow import run_powerflow
 
     pf = run_powerflow(case)
     pos = [x.name for x in case.generators].index("G06")

@@ -4,15 +4,16 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from bench.metrics import summary
-from estimators.base import Problem
-from estimators.events import EventInfo
-from estimators.kalman import EKF, UKF, GridProcess
-from estimators.kalman_core import BatchUKF, ekf_predict, ekf_update, guarded_sqrt, make_ekf, make_points
-from estimators.observability import analyse
-from estimators.testing import check_data, check_estimator
-from grid_models.perturb import perturb_case
-from grid_models.pmu import PMUModel, channel_names, measure
+from dsebench.bench.metrics import summary
+from dsebench.estimators.base import Problem
+from dsebench.estimators.events import EventInfo
+from dsebench.estimators.grid_process import GridProcess
+from dsebench.estimators.kalman import EKF, UKF
+from dsebench.estimators.kalman_core import BatchUKF, ekf_predict, ekf_update, guarded_sqrt, make_ekf, make_points
+from dsebench.estimators.observability import analyse
+from dsebench.estimators.testing import check_data, check_estimator
+from dsebench.grid_models.perturb import perturb_case
+from dsebench.grid_models.pmu import PMUModel, channel_names, measure
 
 
 def _linear_system(seed=0):
@@ -130,9 +131,9 @@ def test_all_pmus_exact_model_tracks_a_fault(cls):
     d, problem, Z, kinds = _all_pmus()
     est = cls().fit(problem)
     assert est.observability_["verdict"] != "unobservable"
-    X_hat = est.estimate(Z[0], d.test.events[0])
-    s = summary(d.test.X[:1], X_hat[None], problem.variables, kinds)
-    assert s["coverage"] == 1.0 and not est.failures()
+    run = est.run_streams(Z[:1], d.test.events[:1])
+    s = summary(d.test.X[:1], run.X, problem.variables, kinds)
+    assert s["coverage"] == 1.0 and run.failures == [[]]
     assert s["l2rel"] < 0.2 and s["l2rel_dx"] < 5.0, s
 
 
@@ -141,12 +142,12 @@ def test_one_pmu_is_reported_and_the_run_completes():
     problem = d.problem.sub_problem((39,))
     assert analyse(problem.grid, (39,))["verdict"] in ("unobservable", "weakly observable")
     est = EKF().fit(problem)
-    X_hat = est.estimate(d.test.Z[0][:, 3:], d.test.events[0])
-    assert X_hat.shape == (101, 177)
+    run = est.run_streams(d.test.Z[:1, :, 3:], d.test.events[:1])
+    assert run.X.shape == (1, 101, 177)
     # the verdict belongs to the layout: reported once by layout_diagnostics, never as a per-scenario failure
     diag = est.layout_diagnostics()
     assert diag["obs_verdict"] in ("unobservable", "weakly observable") and diag["obs_rank"] <= diag["obs_n"]
-    assert not [f for f in est.failures() if f["kind"] == "observability"]
+    assert not [f for f in run.failures[0] if f["kind"] == "observability"]
 
 
 @pytest.mark.parametrize("cls", [EKF, UKF])
@@ -173,11 +174,14 @@ def test_divergence_is_recorded_not_raised():
     est = EKF().fit(d.problem, d.train)
     z = d.test.Z[0].copy()
     z[40:, 0::3] *= 0.5  # the voltages halve: no state explains it
-    X_hat = est.estimate(z, d.test.events[0])
-    fails = [f for f in est.failures() if f["kind"] == "diverged"]
+    run = est.run_streams(np.stack([z, d.test.Z[0]]), d.test.events[:1] * 2)
+    X_hat, fails = run.X[0], [f for f in run.failures[0] if f["kind"] == "diverged"]
     assert fails and 0.8 <= fails[0]["t"] <= 2.0
     k = int(round(fails[0]["t"] / 0.02))
     assert np.isnan(X_hat[k:]).all() and np.isfinite(X_hat[:k]).all()
+    # the failure travels with its stream: the next stream of the same estimator starts clean
+    assert run.failures[1] == [] and np.isfinite(run.X[1]).all()
+    np.testing.assert_array_equal(X_hat, est.estimate(z, d.test.events[0]))
 
 
 def test_perturbed_model_and_unknown_topology_run():
@@ -201,8 +205,8 @@ def test_contract(est):
 
 def _unknown_fault_stream(noise_seed=0):
     """A bolted fault on 16-17 at 0.4 s, cleared by opening the line 0.12 s later, with C37.118 PMU errors."""
-    from grid_models.dynamics import Fault
-    from grid_models.simulate import Scenario, simulate
+    from dsebench.grid_models.dynamics import Fault
+    from dsebench.grid_models.simulate import Scenario, simulate
 
     d = check_data()
     sc = Scenario(fault=Fault(branch="16-17", location=0.4), t_fault=0.4, t_clear=0.52, trip=True)
@@ -234,7 +238,7 @@ def test_disturbance_rules_carry_a_filter_through_a_fault_it_is_not_told_of(cls)
             # the chi-square test fires at the fault's first frame (0.42 s) and for a few frames after
             # clearing (0.52 s), while the state is still off; then the filter re-anchors
             assert flagged[0] == 21 and len(flagged) <= 15 and state["n_reanchored"] >= 1
-            assert not est.failures()
+            assert est.stream_failures(state) == []
     assert err[True]["coverage"] == 1.0
     assert err[True]["l2rel"] < err[False]["l2rel"] or err[False]["coverage"] < 1.0
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bench.metrics import per_variable, summary
+from dsebench.bench.metrics import per_variable, summary
 
 
 def test_l2rel_definitions():

@@ -5,10 +5,10 @@ import shutil
 import numpy as np
 import pytest
 
-from grid_models.dataset import PRESETS, preset_spec
-from grid_models.errors import DsebenchError
-from grid_models.io import loader
-from grid_models.io.loader import BUILTIN_CASES, external_case_files, load_case, resolve_case
+from dsebench.grid_models.dataset import PRESETS, preset_spec
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.io import loader
+from dsebench.grid_models.io.loader import BUILTIN_CASES, external_case_files, load_case, resolve_case
 
 
 @pytest.fixture
@@ -46,7 +46,7 @@ def test_npcc_missing_files_and_missing_package_say_what_to_do(tmp_path, monkeyp
 
 
 def test_npcc_without_its_files_is_a_clean_cli_error(tmp_path, monkeypatch, capsys):
-    from bench.cli import main
+    from dsebench.bench.cli import main
 
     monkeypatch.setenv("DSEBENCH_NPCC_DIR", str(tmp_path))
     assert main(["grid", "info", "--case", "npcc"]) == 2
@@ -55,8 +55,8 @@ def test_npcc_without_its_files_is_a_clean_cli_error(tmp_path, monkeypatch, caps
 
 
 def test_npcc_layouts_follow_its_own_tables(npcc_dir):
-    from grid_models.layouts import A_COUNTS_NPCC, B_CLUSTERS_NPCC, named_layouts
-    from grid_models.shortcircuit import short_circuit_power
+    from dsebench.grid_models.layouts import A_COUNTS_NPCC, B_CLUSTERS_NPCC, named_layouts
+    from dsebench.grid_models.shortcircuit import short_circuit_power
 
     case = load_case("npcc")
     lay = named_layouts(case)
@@ -81,7 +81,7 @@ def test_npcc_preset_is_the_paper_drawing_on_npcc():
 
 
 def test_npcc_suite_expands_on_the_npcc_case(npcc_dir):
-    from bench.suite import load_suite
+    from dsebench.bench.suite import load_suite
 
     suite = load_suite("npcc-pmu-count")
     cells = suite.cells()
@@ -90,7 +90,7 @@ def test_npcc_suite_expands_on_the_npcc_case(npcc_dir):
 
 
 def test_a_suite_checks_explicit_buses_against_its_own_case(npcc_dir, tmp_path):
-    from bench.suite import SuiteError, load_suite
+    from dsebench.bench.suite import SuiteError, load_suite
 
     text = (open(loader.CASES_DIR.parent.parent / "bench" / "suites" / "npcc-pmu-count.toml").read()
             .replace('layout = ["A1", "A2", "A3", "A4", "A5", "A6", "A7", "A8"]', 'layout = ["101,140"]'))
@@ -103,7 +103,7 @@ def test_a_suite_checks_explicit_buses_against_its_own_case(npcc_dir, tmp_path):
 
 
 def test_mismatch_worlds_perturb_gencls_and_ieeex1(npcc_dir):
-    from grid_models.perturb import apply_factors, draw_factors
+    from dsebench.grid_models.perturb import apply_factors, draw_factors
 
     case = load_case("npcc")
     f = draw_factors(case, 0.1, 7)
@@ -122,7 +122,7 @@ def test_mismatch_worlds_perturb_gencls_and_ieeex1(npcc_dir):
 def test_simulate_npcc_from_the_cli(npcc_dir, tmp_path):
     import pandas as pd
 
-    from bench.cli import main
+    from dsebench.bench.cli import main
 
     out = tmp_path / "traj.csv"
     assert main(["simulate", "--case", "npcc", "--fault-line", "7-15", "--fault-location", "0.5", "--clear", "0.1",

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from grid_models.errors import DsebenchError
-from grid_models.pmu import (C37_EPS, C37_TVE_EXCEEDANCE, CHANNELS, PMUModel, c37_118_sigma, channel_names,
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.pmu import (C37_EPS, C37_TVE_EXCEEDANCE, CHANNELS, PMUModel, c37_118_sigma, channel_names,
                              measure, parse_noise)
 
 BUSES = [3, 16, 39]

@@ -9,9 +9,9 @@ from pypower.api import makeYbus, ppoption, runpf
 from pypower.case39 import case39
 from pypower.ext2int import ext2int
 
-from grid_models.io import builtin_case_dir, read_matpower
-from grid_models.network import make_ybus
-from grid_models.powerflow import PowerFlowError, run_powerflow
+from dsebench.grid_models.io import builtin_case_dir, read_matpower
+from dsebench.grid_models.network import make_ybus
+from dsebench.grid_models.powerflow import PowerFlowError, run_powerflow
 
 
 @pytest.fixture(scope="module")

@@ -6,19 +6,19 @@ import dataclasses
 import numpy as np
 import pytest
 
-import bench.environment as environment
-import bench.runner as runner
-from bench.cli import main
-from bench.suite import load_suite
-from estimators.base import Estimator
-from estimators.events import EventInfo, as_event_info
-from estimators.kalman import EKF
-from estimators.testing import check_data
-from grid_models.dataset import build_dataset, preset_spec
-from grid_models.dynamics import Fault
-from grid_models.errors import DsebenchError
-from grid_models.pmu import PMUModel, measure
-from grid_models.simulate import Scenario, simulate
+import dsebench.bench.environment as environment
+import dsebench.bench.runner as runner
+from dsebench.bench.cli import main
+from dsebench.bench.suite import load_suite
+from dsebench.estimators.base import Estimator
+from dsebench.estimators.events import EventInfo, as_event_info
+from dsebench.estimators.kalman import EKF
+from dsebench.estimators.testing import check_data
+from dsebench.grid_models.dataset import build_dataset, preset_spec
+from dsebench.grid_models.dynamics import Fault
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.pmu import PMUModel, measure
+from dsebench.grid_models.simulate import Scenario, simulate
 
 SUITE = """
 [dataset]

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from pypower.api import ppoption, runpf
 
-from grid_models.dynamics import Fault, GridModel, Topology
-from grid_models.errors import CaseFormatError
-from grid_models.export import export_psse
-from grid_models.io import builtin_case_dir, load_case, read_raw
-from grid_models.powerflow import run_powerflow
+from dsebench.grid_models.dynamics import Fault, GridModel, Topology
+from dsebench.grid_models.errors import CaseFormatError
+from dsebench.grid_models.export import export_psse
+from dsebench.grid_models.io import builtin_case_dir, load_case, read_raw
+from dsebench.grid_models.powerflow import run_powerflow
 
 CASE_DIR = builtin_case_dir("ieee39")
 
@@ -91,7 +91,7 @@ def test_line_shunts_are_read_solved_and_exported(tmp_path):
 
 
 def test_line_shunts_stay_at_the_line_ends_in_a_fault_and_go_out_with_the_line(tmp_path):
-    from grid_models.case import Shunt
+    from dsebench.grid_models.case import Shunt
 
     case = load_case(_with_line_shunts(tmp_path))
     br = case.branches[0]

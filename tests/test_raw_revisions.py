@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grid_models.case import Shunt
-from grid_models.errors import CaseFormatError
-from grid_models.io import load_case, read_raw
-from grid_models.powerflow import run_powerflow
+from dsebench.grid_models.case import Shunt
+from dsebench.grid_models.errors import CaseFormatError
+from dsebench.grid_models.io import load_case, read_raw
+from dsebench.grid_models.powerflow import run_powerflow
 
 REVS = range(29, 36)
 TAIL = ["AREA", "TWO-TERMINAL DC", "VSC DC LINE", "IMPEDANCE CORRECTION", "MULTI-TERMINAL DC", "MULTI-SECTION LINE",

@@ -1,10 +1,10 @@
-"""Lost track and time to recover (bench.metrics.recovery), on synthetic records."""
+"""Lost track and time to recover (dsebench.bench.metrics.recovery), on synthetic records."""
 
 
 import numpy as np
 import pytest
 
-from bench.metrics import recovery
+from dsebench.bench.metrics import recovery
 
 DT = 0.01
 T, C = 60, 10  # frames, first post-clearing frame

@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from grid_models.case import Branch, Bus, DynamicRecord, Generator, GridCase
-from grid_models.layouts import B_CLUSTERS, named_layouts, resolve_layout
-from grid_models.errors import DsebenchError
-from grid_models.shortcircuit import short_circuit_power
+from dsebench.grid_models.case import Branch, Bus, DynamicRecord, Generator, GridCase
+from dsebench.grid_models.layouts import B_CLUSTERS, named_layouts, resolve_layout
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.shortcircuit import short_circuit_power
 
 
 def _genrou(xpp):

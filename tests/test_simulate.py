@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from grid_models.dynamics import Fault, GridModel, Topology
-from grid_models.errors import DsebenchError
-from grid_models.simulate import Scenario, simulate, variable_table
+from dsebench.grid_models.dynamics import Fault, GridModel, Topology
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
 
 @pytest.fixture(scope="module")
@@ -163,8 +163,8 @@ def test_pmu_function_matches_simulation(model):
 def test_pss_records_are_refused(ieee39):
     import dataclasses
 
-    from grid_models.case import DynamicRecord
-    from grid_models.errors import CaseDataError
+    from dsebench.grid_models.case import DynamicRecord
+    from dsebench.grid_models.errors import CaseDataError
 
     p = dict(ICS=1, IB=0, A1=0, A2=0, A3=0, A4=0, A5=0, A6=0, T1=0.1, T2=0.02, T3=0.1, T4=0.02, T5=10, T6=10,
              KS=10, LSMAX=0.1, LSMIN=-0.1, VCU=0, VCL=0)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from bench import environment as env
+from dsebench.bench import environment as env
 
 REPO = Path(env.__file__).resolve().parents[1]
 

@@ -6,14 +6,14 @@ import json
 import numpy as np
 import pytest
 
-import grid_models.worlds as worlds
-from grid_models.dataset import build_dataset, preset_spec
-from grid_models.dynamics import Fault, GridModel
-from grid_models.errors import DsebenchError
-from grid_models.perturb import (GENROU_FACTORS, IEEET1_FACTORS, TGOV1_FACTORS, apply_factors, grid_model_for,
+import dsebench.grid_models.worlds as worlds
+from dsebench.grid_models.dataset import build_dataset, preset_spec
+from dsebench.grid_models.dynamics import Fault, GridModel
+from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.perturb import (GENROU_FACTORS, IEEET1_FACTORS, TGOV1_FACTORS, apply_factors, grid_model_for,
                                  load_names, load_shares, perturb_grid)
-from grid_models.simulate import Scenario, simulate
-from grid_models.worlds import WorldCorrupt, build_world, load_world
+from dsebench.grid_models.simulate import Scenario, simulate
+from dsebench.grid_models.worlds import WorldCorrupt, build_world, load_world
 
 M = 0.05
 

@@ -24,12 +24,12 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter  # noq
 
 
 def _problem(layout_name, alpha=0.05, case_name="ieee39"):
-    from estimators.base import Problem, Trajectories
-    from grid_models.dynamics import Fault, GridModel
-    from grid_models.io import load_case
-    from grid_models.layouts import resolve_layout
-    from grid_models.pmu import PMUModel, channel_names, measure
-    from grid_models.simulate import Scenario, simulate, variable_table
+    from dsebench.estimators.base import Problem, Trajectories
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import PMUModel, channel_names, measure
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
     case = load_case(case_name)
     model = GridModel(case)
@@ -59,7 +59,7 @@ def _time_steps(est, Z, scen, frames):
 
 def _naive_ukf_times(est, Z, scen, frames):
     """filterpy's UKF as documented: fx and hx called once per sigma point."""
-    from estimators.kalman import GridProcess
+    from dsebench.estimators.grid_process import GridProcess
 
     proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen)
     n, m = proc.n, 3 * len(proc.cols)
@@ -83,7 +83,7 @@ def _naive_ukf_times(est, Z, scen, frames):
 
 def _naive_ekf_times(est, Z, scen, frames):
     """An EKF whose Jacobians are built one state (one model call) at a time."""
-    from estimators.kalman import GridProcess
+    from dsebench.estimators.grid_process import GridProcess
 
     proc = GridProcess(est.filter_model_, est.layout_, est.dt_, est.substeps, est.pmu_tf, scen)
     y, P = proc.y0(), np.diag(est.p0_**2)
@@ -130,7 +130,7 @@ def _profile(name, est, Z, scen, frames):
 
 
 def main():
-    from estimators.kalman import EKF, UKF
+    from dsebench.estimators.kalman import EKF, UKF
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="ieee39", help="a built-in case or a case file (default ieee39)")

@@ -6,7 +6,7 @@
 Targets (issue 14): fit under 10 s and a step under 0.05 ms on one CPU core. Fits ``linear``
 with the suites' parameters (eta chosen on validation from 0.99 ... 1.0, the ridge strength from
 its default grid) on the paper dataset's train split, scores the first 20 test scenarios with
-bench.metrics, and times ``step`` (p50/p99 of the quietest of five runs of 400 steps). Prints
+dsebench.bench.metrics, and times ``step`` (p50/p99 of the quietest of five runs of 400 steps). Prints
 each figure against its target as a ratio.
 """
 
@@ -30,8 +30,8 @@ PARAMS = {"energy": [0.99, 0.999, 0.9999, 1.0]}
 
 
 def run_case(case):
-    from bench.metrics import summary
-    from estimators.baselines import Linear
+    from dsebench.bench.metrics import summary
+    from dsebench.estimators.baselines import Linear
 
     problem, data, kinds = _data(case)
     est = Linear(**PARAMS)

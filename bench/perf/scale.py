@@ -47,7 +47,7 @@ PRESET_OF = {"ieee39": "paper", "npcc": "npcc"}
 
 
 def _spec(case: str, n: int):
-    from grid_models.dataset import PRESETS, preset_spec
+    from dsebench.grid_models.dataset import PRESETS, preset_spec
 
     preset = PRESET_OF.get(case)
     base = preset_spec(preset) if preset else replace(PRESETS["paper"], case=case)
@@ -56,9 +56,9 @@ def _spec(case: str, n: int):
 
 
 def _model_rows(case_name):
-    from grid_models.dynamics import GridModel
-    from grid_models.io import load_case
-    from grid_models.simulate import variable_table
+    from dsebench.grid_models.dynamics import GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.simulate import variable_table
 
     case = load_case(case_name)
     model = GridModel(case)
@@ -67,7 +67,7 @@ def _model_rows(case_name):
 
 
 def _build(spec, tmp):
-    from grid_models.dataset import build_dataset
+    from dsebench.grid_models.dataset import build_dataset
 
     t0 = time.perf_counter()
     ds = build_dataset(spec, Path(tmp) / "ds", n_jobs=1, progress=False)
@@ -76,8 +76,8 @@ def _build(spec, tmp):
 
 def _vs_andes(case, model, ds, k):
     """(dsebench s/scenario one at a time, ANDES s/scenario) over the first k scenarios, or Nones."""
-    from grid_models import andes_world as aw
-    from grid_models.simulate import simulate
+    from dsebench.grid_models import andes_world as aw
+    from dsebench.grid_models.simulate import simulate
 
     try:
         aw.andes_version()
@@ -99,7 +99,7 @@ def _vs_andes(case, model, ds, k):
 
 
 def _memory(ds, preset):
-    from grid_models.dataset import preset_spec
+    from dsebench.grid_models.dataset import preset_spec
 
     per = ds.X[0].size * 4 / 2**20
     n = preset_spec(preset).n_scenarios if preset else 680
@@ -107,10 +107,10 @@ def _memory(ds, preset):
 
 
 def _problem(ds, X, case, model, layout):
-    from estimators.base import Problem, Trajectories
-    from estimators.events import EventInfo
-    from grid_models.layouts import resolve_layout
-    from grid_models.pmu import PMUModel, channel_names
+    from dsebench.estimators.base import Problem, Trajectories
+    from dsebench.estimators.events import EventInfo
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import PMUModel, channel_names
 
     buses = resolve_layout(layout, case)
     pmu = PMUModel(alpha=0.0, error_model="c37.118")
@@ -127,7 +127,7 @@ def _problem(ds, X, case, model, layout):
 
 
 def _estimator(name, epochs):
-    from estimators.registry import make_estimator
+    from dsebench.estimators.registry import make_estimator
 
     if name in ("shred", "sdn"):
         # a fixed budget: no early stop, fp32 (the training cost at this size, per epoch)
@@ -138,7 +138,7 @@ def _estimator(name, epochs):
 def measure(case_name, args):
     import torch
 
-    from bench.runner import step_latency
+    from dsebench.bench.runner import step_latency
 
     torch.set_num_threads(1)
     out = {}

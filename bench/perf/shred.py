@@ -5,7 +5,7 @@
     python bench/perf/shred.py --latency-only
 
 Trains on the train split (early stopping on val) of the 680-scenario dataset (built or
-reused from the cache), scores the test split with bench.metrics, and prints mean l2,rel [%]
+reused from the cache), scores the test split with dsebench.bench.metrics, and prints mean l2,rel [%]
 beside the paper's figure, the Delta-x variant, fit time, and the per-step latency of the
 streaming step on one CPU core (p50/p99 of the quietest of five runs). Results also go to
 a CSV (``--out``).
@@ -28,11 +28,11 @@ CASES = list(PAPER)
 
 
 def _data(case, seed=0):
-    from grid_models.dataset import build_dataset, preset_spec
-    from grid_models.io import load_case
-    from grid_models.layouts import resolve_layout
-    from grid_models.pmu import PMUModel, channel_names
-    from estimators.base import Problem, Trajectories
+    from dsebench.grid_models.dataset import build_dataset, preset_spec
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import PMUModel, channel_names
+    from dsebench.estimators.base import Problem, Trajectories
 
     ds = build_dataset(preset_spec("paper"), progress=False)
     layout_name, _, noise = case.partition("+")
@@ -50,8 +50,8 @@ def _data(case, seed=0):
 def run_case(case, estimator, params, seed):
     import torch
 
-    from bench.metrics import summary
-    from estimators.registry import make_estimator
+    from dsebench.bench.metrics import summary
+    from dsebench.estimators.registry import make_estimator
 
     torch.set_num_threads(int(params.pop("threads", 1)))
     problem, data, kinds = _data(case, seed)
@@ -88,7 +88,7 @@ def latency(case="A5", steps=3000, repeats=5):
 
 
 def _time_steps(problem, data, steps, repeats):
-    from estimators.shred import SHRED
+    from dsebench.estimators.shred import SHRED
 
     small = type(data["train"])(data["train"].Z[:40], data["train"].X[:40])
     est = SHRED(epochs=1, window_fraction=0.05).fit(problem, small, None)

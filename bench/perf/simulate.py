@@ -17,10 +17,10 @@ import time
 
 import numpy as np
 
-from grid_models.dataset import build_dataset, choose_configurations, draw_candidate, preset_spec
-from grid_models.dynamics import GridModel
-from grid_models.io import load_case
-from grid_models.simulate import simulate, variable_table
+from dsebench.grid_models.dataset import build_dataset, choose_configurations, draw_candidate, preset_spec
+from dsebench.grid_models.dynamics import GridModel
+from dsebench.grid_models.io import load_case
+from dsebench.grid_models.simulate import simulate, variable_table
 
 ANDES_SECONDS_FOR_680 = 30 * 60
 

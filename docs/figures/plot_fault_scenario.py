@@ -11,9 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from grid_models.dynamics import Fault, GridModel  # noqa: E402
-from grid_models.io import load_case  # noqa: E402
-from grid_models.simulate import Scenario, simulate  # noqa: E402
+from dsebench.grid_models.dynamics import Fault, GridModel  # noqa: E402
+from dsebench.grid_models.io import load_case  # noqa: E402
+from dsebench.grid_models.simulate import Scenario, simulate  # noqa: E402
 
 
 def main():

@@ -2,7 +2,7 @@
 
 A record is ``IBUS 'MODEL' ID  p1 p2 ... /``; it may span several lines and
 ends at the ``/``. The parameters of each supported model, in DYR order, are
-declared in :mod:`grid_models.dynamic_models`.
+declared in :mod:`dsebench.grid_models.dynamic_models`.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from grid_models.io import read_dyr, read_matpower, write_raw
+from dsebench.grid_models.io import read_dyr, read_matpower, write_raw
 
 HERE = Path(__file__).resolve().parent
 CASE_DIR = HERE.parent
