@@ -137,7 +137,7 @@ def cmd_simulate(args) -> int:
     import pandas as pd
 
     from dsebench.grid_models.dynamics import Fault, GridModel
-    from dsebench.grid_models.atomic import atomic_write
+    from dsebench.grid_models.storage import atomic_write
     from dsebench.grid_models.io import load_case
     from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
@@ -395,16 +395,20 @@ def cmd_list(args) -> int:
             print(tabulate([(r["name"], r["origin"], r["target"], r["status"] if r["error"] is None else r["error"])
                             for r in rows], headers=["estimator", "from", "class", "status"]))
     elif args.what == "suites":
-        from dsebench.bench.suite import load_suite, shipped_suites
+        from dsebench.bench.suite import SuiteError, load_suite, shipped_suites
 
         rows = []
         for name in shipped_suites():
-            su = load_suite(name)
+            try:
+                su = load_suite(name)
+            except SuiteError as exc:  # e.g. npcc's files are not installed here: list it, say why
+                rows.append({"name": name, "cells": None, "description": f"not runnable here: {exc}"})
+                continue
             rows.append({"name": name, "cells": len(su.cells()), "description": su.description})
         if args.json:
             _print_json(rows)
         else:
-            print(tabulate([(r["name"], r["cells"], r["description"]) for r in rows],
+            print(tabulate([(r["name"], "–" if r["cells"] is None else r["cells"], r["description"]) for r in rows],
                            headers=["suite", "cells", "description"]))
     elif args.what == "cases":
         from dsebench.grid_models.io import BUILTIN_CASES

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from dsebench.grid_models.atomic import atomic_write  # noqa: E402
+from dsebench.grid_models.storage import atomic_write  # noqa: E402
 
 from .leaderboard import FLOOR, _layout_order, normalise, row_kind, world_name  # noqa: E402
 from .metrics import CLASSES  # noqa: E402

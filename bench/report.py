@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from dsebench.grid_models.atomic import atomic_write
+from dsebench.grid_models.storage import atomic_write
 from dsebench.grid_models.errors import DsebenchError
 
 from . import plots

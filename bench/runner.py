@@ -32,9 +32,8 @@ import numpy as np
 import pandas as pd
 
 from dsebench.estimators.base import DEFAULT_PRECISION
-from dsebench.grid_models.atomic import atomic_write, save_npz
 from dsebench.grid_models.errors import DsebenchError
-from dsebench.grid_models.progress import progress_bar
+from dsebench.grid_models.storage import atomic_write, progress_bar, save_npz
 
 from .environment import code_version, environment
 from .suite import Cell, Suite, build_estimator, layout_buses

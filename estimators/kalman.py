@@ -81,7 +81,7 @@ from .events import as_event_info
 from .grid_process import EPS_T, P0_BASE, Q_BASE, R_FLOOR, GridProcess, _wrap_deg
 from .kalman_core import (BatchUKF, CovarianceError, cho_nis, ekf_predict, ekf_update, make_ekf, make_points,
                           nis, repair_covariance)
-from .observability import analyse, perturbed_model
+from .observability import analyse, misspecified_model
 
 #: a state outside these bounds is a diverged filter, whatever its covariance says
 PLAUSIBLE = {"omega": 0.2, "flux": 5.0}
@@ -136,7 +136,7 @@ class _KalmanBase(Estimator):
     # ---- fitting: the filter's own model, R, Q, P0, observability -------------------------------------
     def _fit(self, problem, train, val, seed):
         true_model = problem.grid
-        self.filter_model_ = (perturbed_model(true_model, self.model_error, self.model_seed)
+        self.filter_model_ = (misspecified_model(true_model, self.model_error, self.model_seed)
                               if self.model_error else true_model)
         m = self.filter_model_
         layout = tuple(int(b) for b in problem.layout)
@@ -378,7 +378,7 @@ class _KalmanBase(Estimator):
             from dsebench.grid_models.errors import DsebenchError
 
             raise DsebenchError(f"loading a {self.name} needs the grid model (load(path, grid=GridModel(case)))")
-        self.filter_model_ = (perturbed_model(problem.grid, self.model_error, self.model_seed)
+        self.filter_model_ = (misspecified_model(problem.grid, self.model_error, self.model_seed)
                               if self.model_error else problem.grid)
         self.layout_ = tuple(int(b) for b in problem.layout)
         self.dt_ = float(problem.dt)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from dsebench.grid_models.dynamics import GridModel
-from dsebench.grid_models.perturb import perturb_case
+from dsebench.grid_models.perturb import misspecified_case
 
 from .grid_process import P0_BASE, R_FLOOR, GridProcess
 
@@ -31,9 +31,9 @@ RANK_TOL = 1e-10
 WEAK_COND = 1e8
 
 
-def perturbed_model(model: GridModel, error: float, seed: int) -> GridModel:
+def misspecified_model(model: GridModel, error: float, seed: int) -> GridModel:
     """The filter's own, wrong copy of the grid model."""
-    return GridModel(perturb_case(model.case, error, seed), load_model=model.zip if model.zip != (1.0, 0.0, 0.0)
+    return GridModel(misspecified_case(model.case, error, seed), load_model=model.zip if model.zip != (1.0, 0.0, 0.0)
                      else "impedance")
 
 

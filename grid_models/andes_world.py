@@ -83,14 +83,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write, save_npy
 from .case import GridCase
-from .dataset import Dataset, _sha256_file, case_fingerprint, read_verified
+from .dataset import Dataset, case_fingerprint
 from .errors import DsebenchError
 from .io.loader import load_case
-from .progress import progress_bar
 from .simulate import Scenario, variable_table
-from .worlds import built_manifest, keyed_chunks, run_pool, world_provenance
+from .storage import (StoreCorrupt, atomic_write, built_manifest, keyed_chunks, progress_bar, read_verified,
+                      run_pool, save_npy, sha256_file)
+from .worlds import world_provenance
 
 FORMAT = "dsebench-andes-world/1"
 #: Bump when the hand-over to ANDES or the mapping of its output changes what a build produces.
@@ -126,7 +126,7 @@ class AndesError(DsebenchError):
     """ANDES failed on a step every scenario needs (converting the case), or its output is not readable."""
 
 
-class AndesWorldCorrupt(DsebenchError):
+class AndesWorldCorrupt(StoreCorrupt):
     """A file of the andes world is missing or does not match the hash in its manifest."""
 
 
@@ -623,9 +623,9 @@ def _write(out, ds, key, version, split, ids, X, runs, unmapped, names, sim, cas
     for name, writer in (("X.npy", lambda p: save_npy(p, X)),
                          ("runs.json", lambda p: Path(p).write_text(json.dumps(runs, indent=1)))):
         atomic_write(out / name, writer)
-        files[name] = _sha256_file(out / name)
+        files[name] = sha256_file(out / name)
     for f in sorted(case_dir.iterdir()):
-        files[f"case/{f.name}"] = _sha256_file(f)
+        files[f"case/{f.name}"] = sha256_file(f)
     world_hash = hashlib.sha256((key + "".join(files[k] for k in sorted(files))).encode()).hexdigest()
     secs = [r["seconds"] for r in runs if r["seconds"] is not None]
     failed = [r for r in runs if r["status"] != "ok"]

@@ -147,7 +147,7 @@ class GridCase:
 
     def dynamic(self, gen: Generator, group: str) -> DynamicRecord | None:
         """The record of one model group ('machine', 'exciter', 'governor', 'pss') for a generator."""
-        from .dynamic_models import MODEL_GROUP
+        from .dyr_models import MODEL_GROUP
 
         for rec in self.dynamics:
             if rec.bus == gen.bus and rec.id == gen.id and MODEL_GROUP.get(rec.model) == group:

@@ -1,12 +1,16 @@
-"""Exciters and governors beyond IEEET1/IEEEX1/TGOV1, as small batched blocks of a :class:`GridModel`.
+"""Exciters and governors, as small batched blocks of a :class:`GridModel`, each with its DYR declaration.
 
-Each class holds the devices of one DYR model (one index set, its own state blocks, named
-``<model>_<state>``) and gives the model four things: its state blocks, its equilibrium from the
-machine's initial field voltage or mechanical power, its derivative (writing into ``dx`` and
-returning Efd or Pm of its machines), and its non-windup limited states (``limited``, which
-``clamp`` and the Kalman filters' Jacobian use). The equations and
-their sources are in ``docs/simulator.md``.
+Each class holds the devices of its DYR models (one index set, its own state blocks), declares
+their parameters (``specs``: :class:`~dsebench.grid_models.model_specs.ModelSpec`, in DYR order) and
+reads them only through :meth:`Controller.param`, which refuses an undeclared name. It gives the
+model four things: its state blocks, its equilibrium from the machine's initial field voltage or
+mechanical power, its derivative (writing into ``dx`` and returning Efd or Pm of its machines), and
+its non-windup limited states (``limited``, which ``clamp`` and the Kalman filters' Jacobian use).
+The equations and their sources are in ``docs/simulator.md``.
 
+- :class:`IEEET1`: the IEEE Type 1 exciter (PSS/E's IEEET1) and, with a lead-lag ahead of the
+  regulator, PSS/E's IEEEX1: transducer lag, KA/(1 + sTA) with non-windup limits, the DC exciter
+  with saturation, rate feedback.
 - :class:`SEXS`: PSS/E's simplified excitation system (lead-lag, then a non-windup K/(1 + sTE)).
 - :class:`EXST1`: PSS/E's EXST1, the IEEE (1981/1992) ST1 static exciter: transducer lag, input
   limit, lead-lag, KA/(1 + sTA), the output limited to [Vt VRMIN, Vt VRMAX - KC XadIfd], rate
@@ -14,9 +18,14 @@ their sources are in ``docs/simulator.md``.
 - :class:`ESST3A`: PSS/E's ESST3A, the IEEE 421.5 ST3A static exciter: transducer lag, input limit,
   lead-lag, KA/(1 + sTA), an inner field-voltage loop KM/(1 + sTM) with feedback min(KG Efd, VGMAX),
   Efd = VB VM from a potential or compound source VE through the rectifier regulation FEX.
+- :class:`TGOV1`: the steam turbine-governor of PSS/E's TGOV1 (droop, non-windup valve lag, reheater
+  lead-lag).
 - :class:`IEEEG1`: the IEEE Type 1 steam governor and turbine of PSS/E's IEEEG1 (the high-pressure
   outputs K1, K3, K5, K7 drive the machine; the low-pressure outputs of a cross-compound unit's
   second machine, K2, K4, K6, K8, are refused where nonzero).
+
+:data:`CONTROLLERS` lists the classes in the order their blocks and references follow one another
+in the state vector; :data:`BY_MODEL` finds the class of a DYR model name.
 """
 
 from __future__ import annotations
@@ -24,10 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import CaseDataError
-
-
-def _col(recs, key):
-    return np.array([r.params[key] for r in recs], dtype=float)
+from .model_specs import ModelSpec, Param, column
 
 
 def _hold_at_limits(d, x, lo, hi):
@@ -43,11 +49,14 @@ def _refuse_where(mask, recs, names, why):
 
 
 class Controller:
-    """The devices of one exciter or governor model: ``owners`` (generator positions), ``recs`` (their
-    DYR records), ``names`` (their generators' names). ``ref`` is set by the GridModel: the slice of
-    the context's references (vref or p0) that belongs to these devices."""
+    """The devices of one exciter or governor class: ``owners`` (generator positions), ``recs`` (their
+    DYR records), ``names`` (their generators' names). Set by the GridModel: ``ref``, the slice of the
+    context's references (vref or p0) that belongs to these devices; ``sl``, the state blocks;
+    ``all_machines``, whether the devices are every machine in order (their outputs then are the
+    machines' without a scatter)."""
 
-    model = ""
+    #: the DYR models this class simulates, their parameters declared in DYR order
+    specs: tuple[ModelSpec, ...] = ()
     group = ""  # "exciter" | "governor"
     needs_ifd = False
     needs_phasors = False  # an exciter given the terminal voltage and current phasors (vt_c, it_c)
@@ -58,6 +67,26 @@ class Controller:
         self.n = len(self.recs)
         self.ref = slice(0, 0)
         self.sl: dict = {}
+        self.all_machines = False
+
+    @property
+    def model(self) -> str:
+        """The class's (first) DYR model name, for messages."""
+        return self.specs[0].name
+
+    @classmethod
+    def models(cls) -> tuple[str, ...]:
+        return tuple(s.name for s in cls.specs)
+
+    def param(self, key: str, default=None) -> np.ndarray:
+        """Parameter ``key`` of every device (an undeclared name is refused; ``default`` for a
+        device whose model lacks it, as IEEET1 lacks IEEEX1's TB, TC)."""
+        return column(self.recs, key, self.specs, default)
+
+    def params(self, *keys) -> None:
+        """Set each of ``keys`` as an attribute: its :meth:`param` column."""
+        for k in keys:
+            setattr(self, k, self.param(k))
 
     def blocks(self) -> list[tuple[str, np.ndarray]]:
         """(block name, positions among these devices that have the state), in layout order."""
@@ -75,7 +104,7 @@ class Controller:
 
     def _bad_init(self, mask, what, values, lo, hi):
         for k in np.flatnonzero(mask):
-            raise CaseDataError(f"{self.recs[k].source}: {self.model} of {self.names[k]}: initial {what} "
+            raise CaseDataError(f"{self.recs[k].source}: {self.recs[k].model} of {self.names[k]}: initial {what} "
                                 f"{values[k]:.4f} lies outside [{np.broadcast_to(lo, values.shape)[k]:.4f}, "
                                 f"{np.broadcast_to(hi, values.shape)[k]:.4f}]")
 
@@ -98,15 +127,149 @@ def _lead_lag(x, u, t_lead, t_lag):
 
 
 # ---- exciters --------------------------------------------------------------------------------------
-class SEXS(Controller):
-    """u = Vref - Vt; (1 + sTA)/(1 + sTB) (TA = TA_TB TB); TE dEfd/dt = K y - Efd, EMIN <= Efd <= EMAX."""
+IEEET1_SPEC = ModelSpec(
+    "IEEET1",
+    "exciter",
+    "IEEE Type 1 excitation system (DC commutator exciter with rate feedback)",
+    (),
+    (
+        Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
+        Param("KA", "p.u.", "regulator gain", "pos"),
+        Param("TA", "s", "regulator time constant", "pos"),
+        Param("VRMAX", "p.u.", "regulator output upper limit", "any"),
+        Param("VRMIN", "p.u.", "regulator output lower limit", "any"),
+        Param("KE", "p.u.", "exciter field constant (negative: self-excited shunt field)", "any"),
+        Param("TE", "s", "exciter time constant", "pos"),
+        Param("KF", "p.u.", "rate feedback gain", "nonneg"),
+        Param("TF", "s", "rate feedback time constant", "pos"),
+        Param("SWITCH", "-", "PSS/E switch (0 = standard)", "any"),
+        Param("E1", "p.u.", "exciter voltage for the first saturation point", "nonneg"),
+        Param("SE1", "p.u.", "saturation function at E1", "nonneg"),
+        Param("E2", "p.u.", "exciter voltage for the second saturation point", "nonneg"),
+        Param("SE2", "p.u.", "saturation function at E2", "nonneg"),
+    ),
+)
 
-    model, group = "SEXS", "exciter"
+#: IEEEX1's DYR record is IEEET1's with the lead-lag's TB, TC after TA (its TF is PSS/E's TF1)
+IEEEX1_SPEC = ModelSpec(
+    "IEEEX1",
+    "exciter",
+    "IEEE Type 1 excitation system with a lead-lag (TC, TB) ahead of the regulator (PSS/E's IEEEX1)",
+    (),
+    IEEET1_SPEC.params[:3] + (
+        Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
+        Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
+    ) + IEEET1_SPEC.params[3:],
+)
+
+
+class IEEET1(Controller):
+    """TR dVm/dt = Vt - Vm; TA dVR/dt = KA e - VR (non-windup VRMIN..VRMAX), e = Vref - Vm - VF
+    (IEEEX1: e through the lead-lag (1 + sTC)/(1 + sTB) first); TE dEfd/dt = VR - (KE + SE(Efd)) Efd;
+    VF = sKF/(1 + sTF) Efd. IEEET1 and IEEEX1 devices share one block set, in generator order."""
+
+    specs, group = (IEEET1_SPEC, IEEEX1_SPEC), "exciter"
 
     def __init__(self, owners, recs, names):
         super().__init__(owners, recs, names)
-        self.TATB, self.TB, self.K = _col(recs, "TA_TB"), _col(recs, "TB"), _col(recs, "K")
-        self.TE, self.EMIN, self.EMAX = _col(recs, "TE"), _col(recs, "EMIN"), _col(recs, "EMAX")
+        self.params("TR", "KA", "TA", "VRMAX", "VRMIN", "KE", "TE", "KF", "TF")
+        # IEEEX1's lead-lag ahead of the regulator (IEEET1: none, TB = 0)
+        self.TB, self.TC = self.param("TB", 0.0), self.param("TC", 0.0)
+        self.ll = np.flatnonzero(self.TB > 0)  # devices with a lead-lag state
+        self.tr = np.flatnonzero(self.TR > 0)  # devices with a transducer state
+        self.sat_a, self.sat_b = _exciter_saturation(recs)
+        self._has_sat = bool(np.any(self.sat_b > 0))
+
+    def blocks(self):
+        every = np.arange(self.n)
+        return [("vr", every), ("efd", every), ("xf", every), ("vm", self.tr), ("ll", self.ll)]
+
+    def saturation(self, efd):
+        """SE(Efd) = B (Efd - A)^2 / Efd above A (PSS/E's quadratic form)."""
+        if not self._has_sat:
+            return 0.0
+        a, b = self.sat_a, self.sat_b
+        e = np.maximum(efd, 1e-6)
+        return np.where((b > 0) & (efd > a), b * (efd - a) ** 2 / e, 0.0)
+
+    def init(self, x0, idx, efd0, vt0, xad0=None):
+        vr = (self.KE + self.saturation(efd0)) * efd0
+        for k in np.flatnonzero((vr > self.VRMAX + 1e-9) | (vr < self.VRMIN - 1e-9)):
+            raise CaseDataError(f"{self.names[k]}: initial exciter output VR = {vr[k]:.3f} "
+                                f"lies outside [VRMIN, VRMAX] = [{self.VRMIN[k]}, {self.VRMAX[k]}]")
+        x0[idx["vr"]] = vr
+        x0[idx["efd"]] = efd0
+        x0[idx["xf"]] = self.KF / self.TF * efd0
+        x0[idx["vm"]] = vt0[self.tr]
+        x0[idx["ll"]] = (vr / self.KA)[self.ll]  # the lead-lag's input and output at rest: VR/KA
+        return vt0 + vr / self.KA
+
+    def derivative(self, x, dx, vref, vt, xad=None):
+        sl = self.sl
+        vr, efd, xf = x[:, sl["vr"]], x[:, sl["efd"]], x[:, sl["xf"]]
+        vm = transducer(x, dx, sl["vm"], vt, self.tr, self.TR)
+        kf_tf = self.KF / self.TF
+        vf = kf_tf * efd - xf
+        err = vref - vm - vf
+        if self.ll.size:  # TB dx/dt = u - x, y = x + (TC/TB)(u - x)
+            ll = x[:, sl["ll"]]
+            u = err[:, self.ll]
+            dx[:, sl["ll"]] = (u - ll) / self.TB[self.ll]
+            err = err.copy()
+            err[:, self.ll] = ll + self.TC[self.ll] / self.TB[self.ll] * (u - ll)
+        dvr = (self.KA * err - vr) / self.TA
+        dx[:, sl["vr"]] = _hold_at_limits(dvr, vr, self.VRMIN, self.VRMAX)
+        dx[:, sl["efd"]] = (np.clip(vr, self.VRMIN, self.VRMAX) - (self.KE + self.saturation(efd)) * efd) / self.TE
+        dx[:, sl["xf"]] = (kf_tf * efd - xf) / self.TF
+        return efd
+
+    def limited(self):
+        return [("vr", self.VRMIN, self.VRMAX)]
+
+
+def _exciter_saturation(recs):
+    """(A, B) of SE(E) = B (E - A)^2 / E from the two points (E1, SE1), (E2, SE2) of each exciter."""
+    a = np.zeros(len(recs))
+    b = np.zeros(len(recs))
+    for k, r in enumerate(recs):
+        e1, s1, e2, s2 = (r.params[n] for n in ("E1", "SE1", "E2", "SE2"))
+        if s1 <= 0 or s2 <= 0 or e1 <= 0 or e2 <= 0 or e1 == e2:
+            continue
+        a[k], b[k] = quadratic_fit(e1, s1, e2, s2)
+    return a, b
+
+
+def quadratic_fit(e1, s1, e2, s2):
+    """(A, B) of PSS/E's quadratic saturation S(E) = B (E - A)^2 / E through (E1, S1) and (E2, S2)."""
+    r = np.sqrt(s1 * e1 / (s2 * e2))
+    a = (e1 - r * e2) / (1 - r)
+    return a, s2 * e2 / (e2 - a) ** 2
+
+
+SEXS_SPEC = ModelSpec(
+    "SEXS",
+    "exciter",
+    "Simplified excitation system: a lead-lag (1 + sTA)/(1 + sTB) and a limited lag K/(1 + sTE)",
+    (),
+    (
+        Param("TA_TB", "-", "lead-lag ratio TA/TB", "nonneg"),
+        Param("TB", "s", "lead-lag denominator (lag) time constant", "pos"),
+        Param("K", "p.u.", "gain", "pos"),
+        Param("TE", "s", "exciter time constant", "nonneg"),
+        Param("EMIN", "p.u.", "minimum field voltage", "any"),
+        Param("EMAX", "p.u.", "maximum field voltage", "any"),
+    ),
+)
+
+class SEXS(Controller):
+    """u = Vref - Vt; (1 + sTA)/(1 + sTB) (TA = TA_TB TB); TE dEfd/dt = K y - Efd, EMIN <= Efd <= EMAX."""
+
+    specs, group = (SEXS_SPEC,), "exciter"
+
+    def __init__(self, owners, recs, names):
+        super().__init__(owners, recs, names)
+        self.TATB = self.param("TA_TB")
+        self.params("TB", "K", "TE", "EMIN", "EMAX")
         _refuse_where(~(self.TE > 0), recs, names, "TE = 0 (an algebraic exciter) is not simulated; give TE > 0")
 
     def blocks(self):
@@ -132,16 +295,45 @@ class SEXS(Controller):
         return [("sexs_efd", self.EMIN, self.EMAX)]
 
 
+#: the voltage input, lead-lag and regulator of the static (ST) exciters, in their DYR order
+_ST_INPUT = (
+    Param("TR", "s", "voltage transducer time constant (0: no transducer lag)", "nonneg"),
+    Param("VIMAX", "p.u.", "voltage error upper limit", "any"),
+    Param("VIMIN", "p.u.", "voltage error lower limit", "any"),
+)
+_ST_LEAD_LAG = (
+    Param("TC", "s", "lead-lag numerator (lead) time constant", "nonneg"),
+    Param("TB", "s", "lead-lag denominator (lag) time constant (0: no lead-lag)", "nonneg"),
+)
+_ST_KA = Param("KA", "p.u.", "regulator gain", "pos")
+_ST_KC = Param("KC", "p.u.", "rectifier loading factor (commutating reactance)", "nonneg")
+
+EXST1_SPEC = ModelSpec(
+    "EXST1",
+    "exciter",
+    "IEEE Type ST1 static (potential-source, controlled-rectifier) excitation system",
+    (),
+    _ST_INPUT + _ST_LEAD_LAG + (
+        _ST_KA,
+        Param("TA", "s", "regulator time constant", "nonneg"),
+        Param("VRMAX", "p.u.", "regulator output upper limit (times Vt)", "any"),
+        Param("VRMIN", "p.u.", "regulator output lower limit (times Vt)", "any"),
+        _ST_KC,
+        Param("KF", "p.u.", "rate feedback gain", "nonneg"),
+        Param("TF", "s", "rate feedback time constant", "pos"),
+    ),
+)
+
+
 class EXST1(Controller):
     """TR dVm/dt = Vt - Vm; u = clip(Vref - Vm - VF, VIMIN, VIMAX); (1 + sTC)/(1 + sTB);
     TA dVA/dt = KA y - VA; Efd = clip(VA, Vt VRMIN, Vt VRMAX - KC XadIfd); VF = sKF/(1 + sTF) Efd."""
 
-    model, group = "EXST1", "exciter"
+    specs, group = (EXST1_SPEC,), "exciter"
 
     def __init__(self, owners, recs, names):
         super().__init__(owners, recs, names)
-        for k in ("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF"):
-            setattr(self, k, _col(recs, k))
+        self.params("TR", "VIMAX", "VIMIN", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KC", "KF", "TF")
         _refuse_where(~(self.TA > 0), recs, names, "TA = 0 is not simulated; give TA > 0")
         self.tr = np.flatnonzero(self.TR > 0)  # devices with a transducer lag
         self.ll = np.flatnonzero(self.TB > 0)  # devices with a lead-lag
@@ -200,20 +392,45 @@ def fex(i_n):
                                       np.where(i_n <= 1.0, 1.732 * (1.0 - i_n), 0.0))))
 
 
+ESST3A_SPEC = ModelSpec(
+    "ESST3A",
+    "exciter",
+    "IEEE Type ST3A static exciter (PSS/E's ESST3A): potential- or compound-source controlled rectifier "
+    "with an inner field-voltage loop (KM, TM, KG)",
+    (),
+    _ST_INPUT + (Param("KM", "p.u.", "forward gain of the inner field-voltage loop", "pos"),) + _ST_LEAD_LAG + (
+        _ST_KA,
+        Param("TA", "s", "regulator time constant (0: no regulator lag)", "nonneg"),
+        Param("VRMAX", "p.u.", "regulator output upper limit", "any"),
+        Param("VRMIN", "p.u.", "regulator output lower limit", "any"),
+        Param("KG", "p.u.", "feedback gain of the inner field-voltage loop", "nonneg"),
+        Param("KP", "p.u.", "potential circuit gain (magnitude of KP at angle THETAP)", "nonneg"),
+        Param("KI", "p.u.", "compound (current) circuit gain", "nonneg"),
+        Param("VBMAX", "p.u.", "maximum available exciter voltage", "pos"),
+        _ST_KC,
+        Param("XL", "p.u.", "reactance of the potential source", "nonneg"),
+        Param("VGMAX", "p.u.", "upper limit of the inner loop's feedback KG Efd", "any"),
+        Param("THETAP", "deg", "potential circuit phase angle", "any"),
+        Param("TM", "s", "time constant of the inner field-voltage loop", "nonneg"),
+        Param("VMMAX", "p.u.", "inner loop output upper limit", "any"),
+        Param("VMMIN", "p.u.", "inner loop output lower limit", "any"),
+    ),
+)
+
+
 class ESST3A(Controller):
     """TR dVc/dt = Vt - Vc; u = clip(Vref - Vc, VIMIN, VIMAX); (1 + sTC)/(1 + sTB);
     TA dVR/dt = KA y - VR (non-windup VRMIN..VRMAX; VR = clip(KA y) when TA = 0);
     TM dVM/dt = KM (VR - VG) - VM (non-windup VMMIN..VMMAX); Efd = VB VM, VG = min(KG Efd, VGMAX);
     VB = min(VE FEX(KC XadIfd / VE), VBMAX), VE = |KP e^(j THETAP) Vt + j (KI + KP e^(j THETAP) XL) It|."""
 
-    model, group = "ESST3A", "exciter"
+    specs, group = (ESST3A_SPEC,), "exciter"
     needs_phasors = True  # VE takes the terminal voltage and current phasors
 
     def __init__(self, owners, recs, names):
         super().__init__(owners, recs, names)
-        for k in ("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI",
-                  "VBMAX", "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN"):
-            setattr(self, k, _col(recs, k))
+        self.params("TR", "VIMAX", "VIMIN", "KM", "TC", "TB", "KA", "TA", "VRMAX", "VRMIN", "KG", "KP", "KI",
+                    "VBMAX", "KC", "XL", "VGMAX", "THETAP", "TM", "VMMAX", "VMMIN")
         _refuse_where(~(self.TM > 0), recs, names, "TM = 0 closes the inner loop algebraically (VM = KM (VR - KG "
                       "VB VM)), which is not simulated; give TM > 0")
         _refuse_where(~(self.KP > 0) & ~(self.KI > 0), recs, names, "KP = KI = 0: the rectifier has no power source")
@@ -300,21 +517,105 @@ class ESST3A(Controller):
 
 
 # ---- governors -------------------------------------------------------------------------------------
+TGOV1_SPEC = ModelSpec(
+    "TGOV1",
+    "governor",
+    "Steam turbine-governor (droop, valve lag, reheater lead-lag)",
+    (),
+    (
+        Param("R", "p.u.", "permanent droop on the machine base", "pos"),
+        Param("T1", "s", "governor (valve) time constant", "pos"),
+        Param("VMAX", "p.u.", "maximum valve position (machine base)", "any"),
+        Param("VMIN", "p.u.", "minimum valve position (machine base)", "any"),
+        Param("T2", "s", "reheater lead time constant", "nonneg"),
+        Param("T3", "s", "reheater lag time constant", "pos"),
+        Param("Dt", "p.u.", "turbine damping", "nonneg"),
+    ),
+)
+
+
+class TGOV1(Controller):
+    """T1 dP1/dt = P0 - (omega - 1)/R - P1 (non-windup VMIN..VMAX), T3 dx2/dt = P1 - x2,
+    Pm = x2 + (T2/T3)(P1 - x2) - Dt (omega - 1)."""
+
+    specs, group = (TGOV1_SPEC,), "governor"
+
+    def __init__(self, owners, recs, names):
+        super().__init__(owners, recs, names)
+        self.params("R", "T1", "VMAX", "VMIN", "T2", "T3", "Dt")
+
+    def blocks(self):
+        every = np.arange(self.n)
+        return [("p1", every), ("x2", every)]
+
+    def init(self, x0, idx, pm0):
+        for k in np.flatnonzero((pm0 > self.VMAX + 1e-9) | (pm0 < self.VMIN - 1e-9)):
+            raise CaseDataError(f"{self.names[k]}: initial mechanical power {pm0[k]:.3f} p.u. "
+                                f"lies outside the governor's [VMIN, VMAX] = [{self.VMIN[k]}, {self.VMAX[k]}]")
+        x0[idx["p1"]] = pm0
+        x0[idx["x2"]] = pm0
+        return pm0.copy()
+
+    def derivative(self, x, dx, p0, dw):
+        sl = self.sl
+        p1, x2 = x[:, sl["p1"]], x[:, sl["x2"]]
+        dp1 = (p0 - dw / self.R - p1) / self.T1
+        dx[:, sl["p1"]] = _hold_at_limits(dp1, p1, self.VMIN, self.VMAX)
+        dx[:, sl["x2"]] = (p1 - x2) / self.T3
+        return x2 + self.T2 / self.T3 * (np.clip(p1, self.VMIN, self.VMAX) - x2) - self.Dt * dw
+
+    def limited(self):
+        return [("p1", self.VMIN, self.VMAX)]
+
+
+IEEEG1_SPEC = ModelSpec(
+    "IEEEG1",
+    "governor",
+    "IEEE Type 1 steam turbine-governor: speed lead-lag, rate- and position-limited valve servo, "
+    "four turbine stages (the even K's drive a second, low-pressure machine)",
+    (
+        Param("JBUS", "-", "bus of the low-pressure machine of a cross-compound unit (0: none)", "int"),
+        Param("M", "-", "machine id of the low-pressure machine", "int"),
+    ),
+    (
+        Param("K", "p.u.", "governor gain 1/R (machine base)", "nonneg"),
+        Param("T1", "s", "governor lag time constant", "nonneg"),
+        Param("T2", "s", "governor lead time constant", "nonneg"),
+        Param("T3", "s", "valve positioner time constant", "pos"),
+        Param("UO", "p.u./s", "maximum valve opening rate", "any"),
+        Param("UC", "p.u./s", "maximum valve closing rate (< 0)", "any"),
+        Param("PMAX", "p.u.", "maximum valve position (machine base)", "any"),
+        Param("PMIN", "p.u.", "minimum valve position", "any"),
+        Param("T4", "s", "inlet piping / steam bowl time constant (0: none)", "nonneg"),
+        Param("K1", "p.u.", "high-pressure fraction after T4", "any"),
+        Param("K2", "p.u.", "low-pressure fraction after T4", "any"),
+        Param("T5", "s", "second stage (reheater) time constant (0: none)", "nonneg"),
+        Param("K3", "p.u.", "high-pressure fraction after T5", "any"),
+        Param("K4", "p.u.", "low-pressure fraction after T5", "any"),
+        Param("T6", "s", "third stage time constant (0: none)", "nonneg"),
+        Param("K5", "p.u.", "high-pressure fraction after T6", "any"),
+        Param("K6", "p.u.", "low-pressure fraction after T6", "any"),
+        Param("T7", "s", "fourth stage (second reheater) time constant (0: none)", "nonneg"),
+        Param("K7", "p.u.", "high-pressure fraction after T7", "any"),
+        Param("K8", "p.u.", "low-pressure fraction after T7", "any"),
+    ),
+)
+
+
 class IEEEG1(Controller):
     """T1 dx/dt = dw - x, y = K (x + (T2/T1)(dw - x)) (y = K dw when T1 = 0);
     dGV/dt = clip((P0 - y - GV)/T3, UC, UO), PMIN <= GV <= PMAX (non-windup);
     four stages T_k dx_k/dt = x_(k-1) - x_k (k = 4..7, x_3 = GV; a stage with T_k = 0 passes its input);
     Pm = K1 x4 + K3 x5 + K5 x6 + K7 x7."""
 
-    model, group = "IEEEG1", "governor"
+    specs, group = (IEEEG1_SPEC,), "governor"
     STAGES = ("T4", "T5", "T6", "T7")
     HP = ("K1", "K3", "K5", "K7")
     LP = ("K2", "K4", "K6", "K8")
 
     def __init__(self, owners, recs, names):
         super().__init__(owners, recs, names)
-        for k in ("K", "T1", "T2", "T3", "UO", "UC", "PMAX", "PMIN") + self.STAGES + self.HP + self.LP:
-            setattr(self, k, _col(recs, k))
+        self.params("K", "T1", "T2", "T3", "UO", "UC", "PMAX", "PMIN", *self.STAGES, *self.HP, *self.LP)
         lp = np.stack([getattr(self, k) for k in self.LP]).any(axis=0)
         jbus = np.array([r.params["JBUS"] for r in recs])
         _refuse_where(lp & (jbus != 0), recs, names, "the low-pressure outputs K2, K4, K6, K8 drive a second "
@@ -369,5 +670,10 @@ class IEEEG1(Controller):
         return [("g1_gv", self.PMIN, self.PMAX)]
 
 
-#: DYR model name -> class, in the order their blocks follow IEEET1's and TGOV1's in the state vector
-CONTROLLERS = {c.model: c for c in (SEXS, EXST1, ESST3A, IEEEG1)}
+#: every exciter and governor class, in the order of their blocks in the state vector and of their
+#: references in vref and p0 (IEEET1's and TGOV1's first, as the simulator has always laid them out)
+CONTROLLERS = (IEEET1, TGOV1, SEXS, EXST1, ESST3A, IEEEG1)
+#: DYR model name -> its class
+BY_MODEL = {name: c for c in CONTROLLERS for name in c.models()}
+#: every exciter and governor model's declaration
+SPECS = tuple(spec for c in CONTROLLERS for spec in c.specs)

@@ -35,14 +35,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .atomic import atomic_write, save_npy, save_npz
-from .progress import progress_bar
 from .dynamics import Fault, GridModel
 from .errors import DsebenchError
 from .io.loader import load_case, resolve_case
 from .pmu import PMUModel, measure
 from .powerflow import PowerFlowError
 from .simulate import Scenario, simulate, variable_table
+from .storage import (Chunks, StoreCorrupt, atomic_write, progress_bar, read_verified, save_npy,
+                      sha256_file)
 
 #: Bump when the simulator or the drawing of scenarios changes what a build produces.
 GENERATOR_VERSION = "1"
@@ -94,14 +94,6 @@ PRESETS = {
     # (680 in 100 s), and every fit's SVD and every cell's loading scale with the runs (624 variables)
     "npcc": DatasetSpec(case="npcc", n_scenarios=340),
 }
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def case_fingerprint(case: str) -> str:
@@ -204,36 +196,6 @@ def _simulate_chunk(spec: DatasetSpec, configs, start: int, stop: int):
     rows = [dict(r, stable=bool(st), t_unstable=float(tu)) for (_, r), st, tu in
             zip(drawn, res.stable, res.t_unstable)]
     return start, stop, res.full_state().astype(np.float32), res.t, rows
-
-
-class Chunks:
-    """Finished candidate batches on disk (npz + json with its sha256)."""
-
-    def __init__(self, root: Path):
-        self.dir = root / "chunks"
-        self.dir.mkdir(parents=True, exist_ok=True)
-
-    def _paths(self, start, stop):
-        stem = f"chunk_{start:06d}_{stop:06d}"
-        return self.dir / f"{stem}.npz", self.dir / f"{stem}.json"
-
-    def load(self, start, stop):
-        npz, meta = self._paths(start, stop)
-        if not (npz.exists() and meta.exists()):
-            return None
-        try:
-            info = json.loads(meta.read_text())
-            if info["sha256"] != _sha256_file(npz):
-                return None
-            with np.load(npz) as data:
-                return data["X"], data["t"], info["rows"]
-        except (OSError, ValueError, KeyError):
-            return None  # a partial or corrupt chunk is simply rebuilt
-
-    def save(self, start, stop, X, t, rows):
-        npz, meta = self._paths(start, stop)
-        atomic_write(npz, lambda p: save_npz(p, X=X, t=t))
-        atomic_write(meta, lambda p: Path(p).write_text(json.dumps({"sha256": _sha256_file(npz), "rows": rows})))
 
 
 def build_dataset(spec: DatasetSpec, out_dir=None, *, preset: str | None = None, n_jobs: int | None = None,
@@ -378,7 +340,7 @@ def _write_dataset(out: Path, spec, key, X, t, variables, scen, configs, *, n_ca
         ("scenarios.csv", lambda p: scen.to_csv(p, index=False)),
     ):
         atomic_write(out / name, writer)
-        files[name] = _sha256_file(out / name)
+        files[name] = sha256_file(out / name)
     content = hashlib.sha256("".join(files[k] for k in sorted(files)).encode()).hexdigest()
     manifest = {
         "format": FORMAT,
@@ -405,7 +367,7 @@ def _write_dataset(out: Path, spec, key, X, t, variables, scen, configs, *, n_ca
 
 
 # ---- loading --------------------------------------------------------------------------------
-class DatasetCorrupt(DsebenchError):
+class DatasetCorrupt(StoreCorrupt):
     """A dataset file is missing or does not match the hash in its manifest."""
 
 
@@ -444,34 +406,6 @@ class Dataset:
         X = self.X if index is None else self.X[index]
         return measure(X, self.variable_names, buses, pmu, seed=seed, dataset_rate=self.rate,
                        f_nominal_hz=f_nominal_hz)
-
-
-def read_verified(path, fmt: str, corrupt=None, *, verify: bool = True, kind: str = "dataset"):
-    """(manifest, X) of a directory written as datasets and worlds are: ``manifest.json`` (written
-    last) with the format ``fmt``, the sha256 of every file and the shape of ``X.npy``; with
-    ``verify`` every file's sha256 is checked. ``X`` is memory-mapped. Anything missing or
-    different raises ``corrupt`` (default :class:`DatasetCorrupt`) naming the file."""
-    corrupt = corrupt or DatasetCorrupt
-    path = Path(path)
-    mpath = path / "manifest.json"
-    if not mpath.exists():
-        raise corrupt(f"{path}: no manifest.json (not a {kind}, or its build did not finish)")
-    try:
-        manifest = json.loads(mpath.read_text())
-    except ValueError as exc:
-        raise corrupt(f"{mpath}: not valid JSON ({exc})") from None
-    if manifest.get("format") != fmt:
-        raise corrupt(f"{mpath}: format {manifest.get('format')!r} is not {fmt}")
-    for name, digest in manifest["files"].items():
-        f = path / name
-        if not f.exists():
-            raise corrupt(f"{f}: missing")
-        if verify and _sha256_file(f) != digest:
-            raise corrupt(f"{f}: content does not match its sha256 in the manifest")
-    X = np.load(path / "X.npy", mmap_mode="r")
-    if list(X.shape) != manifest["shape"]["X"]:
-        raise corrupt(f"{path / 'X.npy'}: shape {X.shape} differs from the manifest")
-    return manifest, X
 
 
 def load_dataset(path, verify: bool = True) -> Dataset:

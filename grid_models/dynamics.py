@@ -1,6 +1,7 @@
-"""The dynamic model of a case: GENROU, GENSAL and GENCLS machines, IEEET1/IEEEX1 exciters (and SEXS,
-EXST1, ESST3A in :mod:`dsebench.grid_models.controllers`), TGOV1 governors (and IEEEG1),
-constant-impedance (or ZIP) loads and an algebraic network, as batched numpy functions.
+"""The dynamic model of a case: GENROU, GENSAL and GENCLS machines, their exciters and governors
+(IEEET1, IEEEX1, SEXS, EXST1, ESST3A, TGOV1, IEEEG1: each a device of a
+:mod:`dsebench.grid_models.controllers` class, run in one loop), constant-impedance (or ZIP) loads
+and an algebraic network, as batched numpy functions.
 
 This is the public model interface the simulator and the Kalman filters share.
 
@@ -17,15 +18,16 @@ block          meaning                                                 per
 ``psi1d``      d-axis damper flux linkage                              machine
 ``psi1q``      first q-axis flux, E'd                                  machine
 ``psi2q``      q-axis damper flux linkage                              machine
-``vr``         exciter regulator output                                exciter
-``efd``        exciter output field voltage                            exciter
-``xf``         exciter rate-feedback state                             exciter
-``vm``         voltage transducer output (only where TR > 0)           exciter
-``p1``         governor valve position                                 governor
-``x2``         reheater lag state                                      governor
-``sexs_*``,    SEXS, EXST1, ESST3A and IEEEG1 states, one block set per
-``st1_*``,     model (:mod:`dsebench.grid_models.controllers`), after the blocks
-``st3_*``,     above
+``vr``         IEEET1/IEEEX1 regulator output                          exciter
+``efd``        IEEET1/IEEEX1 output field voltage                      exciter
+``xf``         IEEET1/IEEEX1 rate-feedback state                       exciter
+``vm``         IEEET1/IEEEX1 transducer output (only where TR > 0)     exciter
+``ll``         IEEEX1 lead-lag state (only where TB > 0)               exciter
+``p1``         TGOV1 valve position                                    governor
+``x2``         TGOV1 reheater lag state                                governor
+``sexs_*``,    SEXS, EXST1, ESST3A and IEEEG1 states: each controller
+``st1_*``,     class's blocks, in the order of
+``st3_*``,     :data:`~dsebench.grid_models.controllers.CONTROLLERS`
 ``g1_*``
 =============  =====================================================  ========
 
@@ -56,11 +58,7 @@ the fault node of a line fault eliminated): an exact Kron reduction, computed on
 per topology. ZIP loads add a voltage-dependent current, solved by a few
 fixed-point sweeps on the same Z each evaluation.
 
-IEEET1: TA dVR/dt = KA (Vref - Vm - VF) - VR (non-windup limits VRMIN..VRMAX),
-(IEEEX1 the same with a lead-lag (1 + sTC)/(1 + sTB) on Vref - Vm - VF ahead of KA),
-TE dEfd/dt = VR - (KE + SE(Efd)) Efd, VF = sKF/(1 + sTF) Efd, TR dVm/dt = Vt - Vm.
-TGOV1: T1 dP1/dt = P0 - (omega - 1)/R - P1 (non-windup VMIN..VMAX), T3 dx2/dt = P1 - x2,
-Pm = x2 + (T2/T3)(P1 - x2) - Dt (omega - 1).
+The exciters' and governors' equations are their classes' (:mod:`dsebench.grid_models.controllers`).
 
 Saturation (PSS/E): GENROU adds Se(|psi''|) psi''d to XadIfd and Se(|psi''|) psi''q (Xq - Xl)/(Xd - Xl)
 to E'd's equation; GENSAL adds Se(E'q) E'q to XadIfd; Se(x) = B (x - A)^2 / x from S(1.0), S(1.2).
@@ -75,8 +73,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .case import GridCase
-from .controllers import CONTROLLERS, _hold_at_limits, transducer
+from .controllers import BY_MODEL, CONTROLLERS, quadratic_fit
 from .errors import CaseDataError, DsebenchError
+from .model_specs import MACHINES, column
 from .network import make_ybus
 from .powerflow import run_powerflow
 
@@ -178,10 +177,6 @@ class Context:
     e_cls: np.ndarray = None  # (B|1, n_cls) |E'| of the classical machines
 
 
-def _col(params, key):
-    return np.array([p[key] for p in params], dtype=float)
-
-
 class GridModel:
     """Batched dynamic model of a case.
 
@@ -198,6 +193,10 @@ class GridModel:
         split (the mismatch worlds of :mod:`dsebench.grid_models.worlds`) applies row b to the loads of
         bus b; rows of buses without load are ignored. ``zip`` is then a tuple of per-bus tuples
         (so ``GridModel(case, load_model=model.zip)`` rebuilds it) and ``zip_bus`` the array.
+
+    The machines are the model's own; every exciter and governor is a device of one of the
+    :data:`~dsebench.grid_models.controllers.CONTROLLERS` classes (``controllers``), which the model
+    runs in one loop, in their order, with no model special-cased here.
     """
 
     def __init__(self, case: GridCase, load_model="impedance", zip_vmin: float = 0.7):
@@ -206,6 +205,21 @@ class GridModel:
         self.omega_b = 2 * np.pi * case.frequency_hz
         self.bus_pos = case.bus_index()
         self.n_bus = len(case.buses)
+        self._loads(load_model, zip_vmin)
+        self.gens = [g for g in case.generators if g.in_service]
+        self.n_gen = len(self.gens)
+        self.gen_names = [g.name for g in self.gens]
+        self.gen_bus = np.array([self.bus_pos[g.bus] for g in self.gens], dtype=int)
+        self.branch_names = case.branch_names()
+        self._branch_by_name = dict(zip(self.branch_names, case.branches))
+        self._machines([self._machine_record(g) for g in self.gens])
+        self._devices()
+        self._layout()
+        self._net_cache: dict = {}
+        self._op_cache: dict = {}
+
+    def _loads(self, load_model, zip_vmin):
+        """The load model: ``zip`` (and ``zip_bus`` for a per-bus split), checked."""
         self.zip_bus = None  # (n_bus, 3) with a per-bus split, else None
         if isinstance(load_model, str) and load_model == "impedance":
             self.zip = (1.0, 0.0, 0.0)
@@ -217,7 +231,7 @@ class GridModel:
             bad = np.flatnonzero(~np.isfinite(shares).all(axis=1) | (shares.min(axis=1) < 0)
                                  | (np.abs(shares.sum(axis=1) - 1.0) > 1e-9))
             if bad.size:
-                b = case.buses[int(bad[0])].number
+                b = self.case.buses[int(bad[0])].number
                 raise DsebenchError(f"ZIP load fractions {tuple(shares[bad[0]])} of bus {b} must be >= 0 "
                                     "and sum to 1")
             self.zip_bus = shares
@@ -231,48 +245,23 @@ class GridModel:
         self._linear_loads = (self.zip == (1.0, 0.0, 0.0) if self.zip_bus is None
                               else bool(np.all(self.zip_bus == (1.0, 0.0, 0.0))))
         self.zip_vmin = zip_vmin
-        self.gens = [g for g in case.generators if g.in_service]
-        self.n_gen = len(self.gens)
-        self.gen_names = [g.name for g in self.gens]
-        self.gen_bus = np.array([self.bus_pos[g.bus] for g in self.gens], dtype=int)
-        self.branch_names = case.branch_names()
-        self._branch_by_name = dict(zip(self.branch_names, case.branches))
 
-        mach, exc, gov, models = [], [], [], []
-        ctrl: dict[str, list] = {name: [] for name in CONTROLLERS}  # the other exciter/governor models' devices
-        for k, g in enumerate(self.gens):
-            rec = case.dynamic(g, "machine")
-            if rec is None or rec.model not in MACHINE_MODELS:
-                raise CaseDataError(f"generator {g.name} at bus {g.bus} has no machine record ({', '.join(MACHINE_MODELS)}): "
-                                    "the simulator needs one for every in-service generator")
-            if rec.model == "GENCLS" and not g.zsource_x_pu > 0:
-                raise CaseDataError(f"{rec.source}: GENCLS of {g.name} needs the generator's source reactance "
-                                    f"ZX > 0 in the network file (its X'd), got {g.zsource_x_pu}")
-            models.append(rec.model)
-            mach.append(rec.params)
-            # IEEET1/IEEEX1 and TGOV1 are GridModel's own blocks; the other models are controllers'
-            for group, own, into in (("exciter", ("IEEET1", "IEEEX1"), exc), ("governor", ("TGOV1",), gov)):
-                d = case.dynamic(g, group)
-                if d is None:
-                    continue
-                if group == "exciter" and rec.model == "GENCLS":
-                    raise CaseDataError(f"{d.source}: {d.model} of {g.name}: a classical machine (GENCLS) has no "
-                                        "field winding to excite")
-                if d.model in own:
-                    into.append((k, d.params))
-                elif d.model in CONTROLLERS:
-                    ctrl[d.model].append((k, d))
-                else:
-                    raise CaseDataError(f"{d.source}: {group} {d.model} of {g.name} is read from the DYR but not "
-                                        "simulated yet")
-            pss = case.dynamic(g, "pss")
-            if pss is not None:  # refuse rather than silently simulate without it
-                raise CaseDataError(f"{pss.source}: {pss.model} (power system stabiliser) of {g.name} is read "
-                                    "from the DYR but not simulated yet; remove the record to simulate without it")
-        self.machine_models = models
-        self.mbase_ratio = np.array([g.mbase_mva / case.base_mva for g in self.gens])  # S_mach / S_base
-        # machines with a field winding (GENROU, GENSAL) carry the flux states; GENCLS (classical)
-        # machines only delta and omega. The machine parameters below are over the field machines.
+    def _machine_record(self, g):
+        rec = self.case.dynamic(g, "machine")
+        if rec is None or rec.model not in MACHINE_MODELS:
+            raise CaseDataError(f"generator {g.name} at bus {g.bus} has no machine record ({', '.join(MACHINE_MODELS)}): "
+                                "the simulator needs one for every in-service generator")
+        if rec.model == "GENCLS" and not g.zsource_x_pu > 0:
+            raise CaseDataError(f"{rec.source}: GENCLS of {g.name} needs the generator's source reactance "
+                                f"ZX > 0 in the network file (its X'd), got {g.zsource_x_pu}")
+        return rec
+
+    def _machines(self, recs):
+        """The machines' parameters and the sub-transient model's constants. Machines with a field
+        winding (GENROU, GENSAL) carry the flux states; GENCLS (classical) machines only delta and
+        omega. The parameters below the swing's (H, D) are over the field machines."""
+        models = self.machine_models = [r.model for r in recs]
+        self.mbase_ratio = np.array([g.mbase_mva / self.case.base_mva for g in self.gens])  # S_mach / S_base
         self.rou = np.array([k for k, m in enumerate(models) if m == "GENROU"], dtype=int)
         self.sal = np.array([k for k, m in enumerate(models) if m == "GENSAL"], dtype=int)
         self.cls = np.array([k for k, m in enumerate(models) if m == "GENCLS"], dtype=int)
@@ -282,18 +271,16 @@ class GridModel:
         is_sal = np.array([models[k] == "GENSAL" for k in self.fld], dtype=bool)
         self._fs = np.flatnonzero(is_sal)  # GENSAL positions among the field machines
         self._fr = np.flatnonzero(~is_sal)  # GENROU positions: the owners of psi1q
-        p = mach
-        self.H, self.D = _col(p, "H"), _col(p, "D")
-        pr = [p[k] for k in self.fld]
-        self.Xd, self.Xq, self.Xdp = _col(pr, "Xd"), _col(pr, "Xq"), _col(pr, "Xd_p")
+        self.H, self.D = column(recs, "H", MACHINES), column(recs, "D", MACHINES)
+        fr = [recs[k] for k in self.fld]
+        self.Xd, self.Xq, self.Xdp, self.Xl = (column(fr, k, MACHINES) for k in ("Xd", "Xq", "Xd_p", "Xl"))
         # GENSAL has no transient q winding: X'q = Xq and T'q0 unused (1.0), so that E'd = 0 stays 0
-        self.Xqp = np.array([q.get("Xq_p", q["Xq"]) for q in pr], dtype=float)
-        self.Xl = _col(pr, "Xl")
-        self.Td0p, self.Td0pp, self.Tq0pp = (_col(pr, k) for k in ("Tdo_p", "Tdo_pp", "Tqo_pp"))
-        self.Tq0p = np.array([q.get("Tqo_p", 1.0) for q in pr], dtype=float)
+        self.Xqp = np.array([r.params.get("Xq_p", r.params["Xq"]) for r in fr], dtype=float)
+        self.Td0p, self.Td0pp, self.Tq0pp = (column(fr, k, MACHINES) for k in ("Tdo_p", "Tdo_pp", "Tqo_pp"))
+        self.Tq0p = column(fr, "Tqo_p", MACHINES, default=1.0)
         # the reactance behind which each machine's EMF sits: X''d (GENROU, GENSAL), X'd = ZSORCE's X (GENCLS)
-        self.Xpp = np.array([p[k]["Xd_pp"] if m != "GENCLS" else self.gens[k].zsource_x_pu
-                             for k, m in enumerate(models)], dtype=float)
+        self.Xpp = np.array([r.params["Xd_pp"] if m != "GENCLS" else self.gens[k].zsource_x_pu
+                             for k, (r, m) in enumerate(zip(recs, models))], dtype=float)
         xpp_r = self.Xpp[self._f]
         self.gd1 = (xpp_r - self.Xl) / (self.Xdp - self.Xl)
         self.gq1 = (xpp_r - self.Xl) / (self.Xqp - self.Xl)
@@ -304,44 +291,55 @@ class GridModel:
         self.gq2[self._fs] = 0.0
         self.xq2 = self.Xqp - self.Xl  # what a q-damper's flux loses to Iq: X'q - Xl (GENROU)
         self.xq2[self._fs] = (self.Xq - xpp_r)[self._fs]  # Xq - X''q (GENSAL)
-        self._machine_saturation([case.dynamic(g, "machine") for g in self.gens])
-        # the old GENROU-only path (no GENSAL, no saturation) is kept as it was, bit for bit
-        self._plain = not self._fs.size and not self._msat.size
+        self._machine_saturation(recs)
+        # unsaturated round-rotor machines only: dE'q/dt in the form (Efd - E'q - ...) the simulator has
+        # always evaluated it in, which keeps the ieee39 trajectories bit for bit (_field_derivative)
+        self._eqp_first = not self._fs.size and not self._msat.size
         self.xpp_sys = self.Xpp / self.mbase_ratio  # X''d on the system base
         self._inv_jxpp = 1.0 / (1j * self.Xpp)
-
-        self.exc_gen = np.array([k for k, _ in exc], dtype=int)
-        ep = [q for _, q in exc]
-        self.n_exc = len(ep)
-        self.TR, self.KA, self.TA = _col(ep, "TR"), _col(ep, "KA"), _col(ep, "TA")
-        self.VRMAX, self.VRMIN, self.KE, self.TE = _col(ep, "VRMAX"), _col(ep, "VRMIN"), _col(ep, "KE"), _col(ep, "TE")
-        self.KF, self.TF = _col(ep, "KF"), _col(ep, "TF")
-        # IEEEX1's lead-lag (1 + sTC)/(1 + sTB) ahead of the regulator (IEEET1: none, TB = 0)
-        self.TB = np.array([q.get("TB", 0.0) for q in ep], dtype=float)
-        self.TC = np.array([q.get("TC", 0.0) for q in ep], dtype=float)
-        self.ll_exc = np.flatnonzero(self.TB > 0)  # exciters with a lead-lag state
-        self.sat_a, self.sat_b = _exciter_saturation(ep)
-        self.tr_exc = np.flatnonzero(self.TR > 0)  # exciters with a transducer state
-
-        self.gov_gen = np.array([k for k, _ in gov], dtype=int)
-        gp = [q for _, q in gov]
-        self.n_gov = len(gp)
-        self.R, self.T1, self.VMAX, self.VMIN = _col(gp, "R"), _col(gp, "T1"), _col(gp, "VMAX"), _col(gp, "VMIN")
-        self.T2, self.T3, self.Dt = _col(gp, "T2"), _col(gp, "T3"), _col(gp, "Dt")
-        # SEXS, EXST1, ESST3A, IEEEG1: one block set per model; their references follow IEEET1's (vref) and TGOV1's (p0)
-        self.controllers = [CONTROLLERS[name]([k for k, _ in devs], [r for _, r in devs],
-                                              [self.gen_names[k] for k, _ in devs])
-                            for name, devs in ctrl.items() if devs]
-        self._exc_ctrl = [c for c in self.controllers if c.group == "exciter"]
-        self._gov_ctrl = [c for c in self.controllers if c.group == "governor"]
-        n_ref = {"exciter": self.n_exc, "governor": self.n_gov}
-        for c in self.controllers:
-            c.ref = slice(n_ref[c.group], n_ref[c.group] + c.n)
-            n_ref[c.group] += c.n
         self._fld_pos = np.full(self.n_gen, -1)
         self._fld_pos[self.fld] = np.arange(len(self.fld))  # a generator's position among the field machines
 
-        # state layout
+    def _devices(self):
+        """Every exciter and governor as a device of its controller class, refusing what is not simulated."""
+        found: dict = {cls: [] for cls in CONTROLLERS}
+        for k, g in enumerate(self.gens):
+            for group in ("exciter", "governor"):
+                d = self.case.dynamic(g, group)
+                if d is None:
+                    continue
+                if group == "exciter" and self.machine_models[k] == "GENCLS":
+                    raise CaseDataError(f"{d.source}: {d.model} of {g.name}: a classical machine (GENCLS) has no "
+                                        "field winding to excite")
+                cls = BY_MODEL.get(d.model)
+                if cls is None or cls.group != group:
+                    raise CaseDataError(f"{d.source}: {group} {d.model} of {g.name} is read from the DYR but not "
+                                        "simulated yet")
+                found[cls].append((k, d))
+            pss = self.case.dynamic(g, "pss")
+            if pss is not None:  # refuse rather than silently simulate without it
+                raise CaseDataError(f"{pss.source}: {pss.model} (power system stabiliser) of {g.name} is read "
+                                    "from the DYR but not simulated yet; remove the record to simulate without it")
+        self.controllers = [cls([k for k, _ in devs], [d for _, d in devs], [self.gen_names[k] for k, _ in devs])
+                            for cls, devs in found.items() if devs]
+        self.exciters = [c for c in self.controllers if c.group == "exciter"]
+        self.governors = [c for c in self.controllers if c.group == "governor"]
+        n_ref = {"exciter": 0, "governor": 0}  # each device's references: its slice of vref or p0
+        for c in self.controllers:
+            c.ref = slice(n_ref[c.group], n_ref[c.group] + c.n)
+            n_ref[c.group] += c.n
+            c.all_machines = bool(np.array_equal(c.owners, np.arange(self.n_gen)))
+        self.n_exc, self.n_gov = n_ref["exciter"], n_ref["governor"]
+
+    def controller(self, model: str):
+        """The controller whose devices are of DYR ``model`` (IEEET1 also holds the IEEEX1 devices)."""
+        for c in self.controllers:
+            if model in c.models():
+                return c
+        raise DsebenchError(f"case {self.case.name!r} has no {model} device")
+
+    def _layout(self):
+        """The state vector: the machines' blocks, then each controller's, as contiguous named blocks."""
         names, units, kinds, owners = [], [], [], []
         self.idx: dict[str, np.ndarray] = {}
         pos = 0
@@ -359,16 +357,8 @@ class GridModel:
 
         for s in GEN_STATES:
             owners_ = (self.gen_names if s in ("delta", "omega") else
-                       [n for n, mdl in zip(self.gen_names, models) if mdl in FLUX_OWNERS[s]])
+                       [n for n, mdl in zip(self.gen_names, self.machine_models) if mdl in FLUX_OWNERS[s]])
             block(s, owners_, "rad" if s == "delta" else "p.u.")
-        exc_names = [self.gen_names[k] for k in self.exc_gen]
-        gov_names = [self.gen_names[k] for k in self.gov_gen]
-        for s in ("vr", "efd", "xf"):
-            block(s, exc_names, "p.u.")
-        block("vm", [exc_names[k] for k in self.tr_exc], "p.u.")
-        block("ll", [exc_names[k] for k in self.ll_exc], "p.u.")
-        block("p1", gov_names, "p.u.")
-        block("x2", gov_names, "p.u.")
         for c in self.controllers:
             for name, have in c.blocks():
                 block(name, [c.names[j] for j in have], "p.u.")
@@ -377,18 +367,11 @@ class GridModel:
         self.sl = {k: slice(int(v[0]), int(v[-1]) + 1) if len(v) else slice(0, 0) for k, v in self.idx.items()}
         for c in self.controllers:
             c.sl = self.sl
-        self._exc_all = np.array_equal(self.exc_gen, np.arange(self.n_gen))
-        self._gov_all = np.array_equal(self.gov_gen, np.arange(self.n_gen))
-        self._has_sat = bool(np.any(self.sat_b > 0))
         self.state_names, self.state_units, self.state_kinds, self.state_owners = names, units, kinds, owners
         self._state_of = {(k, o): j for j, (k, o) in enumerate(zip(kinds, owners))}
-        # the non-windup limited blocks (name, lo, hi), in this order: see limited_states
-        lim = [("vr", self.VRMIN, self.VRMAX), ("p1", self.VMIN, self.VMAX)]
-        lim += [t for c in self.controllers for t in c.limited()]
-        self._limited = [(name, np.asarray(lo, float), np.asarray(hi, float)) for name, lo, hi in lim
-                         if len(self.idx[name])]
-        self._net_cache: dict = {}
-        self._op_cache: dict = {}
+        # the non-windup limited blocks (name, lo, hi), in the controllers' order: see limited_states
+        self._limited = [(name, np.asarray(lo, float), np.asarray(hi, float)) for c in self.controllers
+                         for name, lo, hi in c.limited() if len(self.idx[name])]
 
     # ---- network ---------------------------------------------------------------------------
     def check_outages(self, outages) -> frozenset:
@@ -511,32 +494,15 @@ class GridModel:
         for name, val in zip(GEN_STATES, (delta, np.ones(self.n_gen), eqp, psikd, edp[self._fr], psikq)):
             x0[self.idx[name]] = val
 
-        efd_e = efd[self.exc_gen]
-        vr = (self.KE + self._sat(efd_e)) * efd_e
-        for k in np.flatnonzero((vr > self.VRMAX + 1e-9) | (vr < self.VRMIN - 1e-9)):
-            raise CaseDataError(f"{self.gen_names[self.exc_gen[k]]}: initial exciter output VR = {vr[k]:.3f} "
-                                f"lies outside [VRMIN, VRMAX] = [{self.VRMIN[k]}, {self.VRMAX[k]}]")
-        vref = np.abs(vt[self.exc_gen]) + vr / self.KA
-        x0[self.idx["vr"]] = vr
-        x0[self.idx["efd"]] = efd_e
-        x0[self.idx["xf"]] = self.KF / self.TF * efd_e
-        x0[self.idx["vm"]] = np.abs(vt[self.exc_gen])[self.tr_exc]
-        x0[self.idx["ll"]] = (vr / self.KA)[self.ll_exc]  # the lead-lag's input and output at rest: VR/KA
-        pm_g = te[self.gov_gen]
-        for k in np.flatnonzero((pm_g > self.VMAX + 1e-9) | (pm_g < self.VMIN - 1e-9)):
-            raise CaseDataError(f"{self.gen_names[self.gov_gen[k]]}: initial mechanical power {pm_g[k]:.3f} p.u. "
-                                f"lies outside the governor's [VMIN, VMAX] = [{self.VMIN[k]}, {self.VMAX[k]}]")
-        x0[self.idx["p1"]] = pm_g
-        x0[self.idx["x2"]] = pm_g
-        vrefs, p0s = [vref], [pm_g.copy()]
-        for c in self.controllers:  # at rest XadIfd = Efd
+        vrefs, p0s = [], []
+        for c in self.controllers:  # each device's equilibrium and reference; at rest XadIfd = Efd
             o = c.owners
             if c.group == "exciter":
                 ph = {"vt_c": vt[o], "it_c": i_m[o]} if c.needs_phasors else {}
                 vrefs.append(c.init(x0, self.idx, efd[o], np.abs(vt[o]), efd[o], **ph))
             else:
                 p0s.append(c.init(x0, self.idx, te[o]))
-        vref, p0 = (np.concatenate(v) if len(v) > 1 else v[0] for v in (vrefs, p0s))
+        vref, p0 = (v[0] if len(v) == 1 else np.concatenate(v) if v else np.zeros(0) for v in (vrefs, p0s))
         op = OperatingPoint(outages, v0, x0, vref, p0, efd, te, y_load, load_i, load_p, vabs, e_cls)
         self._op_cache[outages] = op
         return op
@@ -555,7 +521,7 @@ class GridModel:
             if not 1.2 * s12 > s1:  # else no quadratic through both points rises from A < 1
                 raise CaseDataError(f"{rec.source}: {rec.model} saturation of {self.gen_names[k]} needs "
                                     f"1.2 S(1.2) > S(1.0), got S(1.0) = {s1}, S(1.2) = {s12}")
-            self.msat_a[j], self.msat_b[j] = _quadratic_fit(1.0, s1, 1.2, s12)
+            self.msat_a[j], self.msat_b[j] = quadratic_fit(1.0, s1, 1.2, s12)
         self._msat = np.flatnonzero(self.msat_b > 0)  # positions among the field machines
         is_sal = np.zeros(n, dtype=bool)
         is_sal[self._fs] = True
@@ -579,14 +545,6 @@ class GridModel:
         xpp = self.Xpp[self._f]
         se = self.msat_b * np.maximum(psi_abs - self.msat_a, 0.0) ** 2 / np.maximum(psi_abs, 1e-6)
         return xpp + (self.Xq - xpp) / (1.0 + se * self.sat_kq)
-
-    def _sat(self, efd):
-        """IEEET1 exciter saturation SE(Efd) = B (Efd - A)^2 / Efd above A (PSS/E's quadratic form)."""
-        if not self._has_sat:
-            return 0.0
-        a, b = self.sat_a, self.sat_b
-        e = np.maximum(efd, 1e-6)
-        return np.where((b > 0) & (efd > a), b * (efd - a) ** 2 / e, 0.0)
 
     # ---- batched evaluation ----------------------------------------------------------------
     def context(self, pairs) -> Context:
@@ -687,67 +645,11 @@ class GridModel:
         te = psi_dpp * iq - psi_qpp * id_
 
         omega = x[:, i["omega"]]
-        eqp, psikd, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi2q"]]
         dx = np.empty_like(x) if out is None else out
-
-        if self.n_exc:
-            vr, efd_e, xf = x[:, i["vr"]], x[:, i["efd"]], x[:, i["xf"]]
-            vabs = np.abs(vt if self._exc_all else vt[:, self.exc_gen])
-            vm = transducer(x, dx, i["vm"], vabs, self.tr_exc, self.TR)
-            kf_tf = self.KF / self.TF
-            vf = kf_tf * efd_e - xf
-            vref = ctx.vref[..., :self.n_exc] if self._exc_ctrl else ctx.vref  # IEEET1's references come first
-            err = vref - vm - vf
-            if self.ll_exc.size:  # TB dx/dt = u - x, y = x + (TC/TB)(u - x)
-                ll = x[:, i["ll"]]
-                u = err[:, self.ll_exc]
-                dx[:, i["ll"]] = (u - ll) / self.TB[self.ll_exc]
-                err = err.copy()
-                err[:, self.ll_exc] = ll + self.TC[self.ll_exc] / self.TB[self.ll_exc] * (u - ll)
-            dvr = (self.KA * err - vr) / self.TA
-            dx[:, i["vr"]] = _hold_at_limits(dvr, vr, self.VRMIN, self.VRMAX)
-            dx[:, i["efd"]] = (np.clip(vr, self.VRMIN, self.VRMAX) - (self.KE + self._sat(efd_e)) * efd_e) / self.TE
-            dx[:, i["xf"]] = (kf_tf * efd_e - xf) / self.TF
-            efd = _per_machine(efd_e, ctx.efd0, self.exc_gen, self._exc_all)
-        else:
-            efd = ctx.efd0
-        if self._exc_ctrl:
-            efd = np.broadcast_to(efd, (x.shape[0], self.n_gen)).copy()
-            vabs_all = np.abs(vt)
-            xad = None
-            for c in self._exc_ctrl:
-                if c.needs_ifd and xad is None:
-                    f = self._f
-                    xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
-                ph = {"vt_c": vt[:, c.owners], "it_c": i_m[:, c.owners]} if c.needs_phasors else {}
-                efd[:, c.owners] = c.derivative(x, dx, ctx.vref[..., c.ref], vabs_all[:, c.owners],
-                                                xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None, **ph)
-        if self.n_gov:
-            p1, x2 = x[:, i["p1"]], x[:, i["x2"]]
-            dw = (omega if self._gov_all else omega[:, self.gov_gen]) - 1.0
-            p0 = ctx.p0[..., :self.n_gov] if self._gov_ctrl else ctx.p0  # TGOV1's references come first
-            dp1 = (p0 - dw / self.R - p1) / self.T1
-            dx[:, i["p1"]] = _hold_at_limits(dp1, p1, self.VMIN, self.VMAX)
-            dx[:, i["x2"]] = (p1 - x2) / self.T3
-            pm_g = x2 + self.T2 / self.T3 * (np.clip(p1, self.VMIN, self.VMAX) - x2) - self.Dt * dw
-            pm = _per_machine(pm_g, ctx.pm0, self.gov_gen, self._gov_all)
-        else:
-            pm = ctx.pm0
-        if self._gov_ctrl:
-            pm = np.broadcast_to(pm, (x.shape[0], self.n_gen)).copy()
-            for c in self._gov_ctrl:
-                pm[:, c.owners] = c.derivative(x, dx, ctx.p0[..., c.ref], omega[:, c.owners] - 1.0)
-
+        efd = self._exciter_outputs(x, dx, ctx, vt, i_m, id_, psi_dpp, psi_qpp)
+        pm = self._governor_outputs(x, dx, ctx, omega)
         r = self._f  # the field machines' currents and field voltages (all of them: a view)
-        id_r, iq_r, efd_r = id_[:, r], iq[:, r], efd[..., r]
-        if self._plain:  # GENROU without saturation only: the original expressions, bit for bit
-            edp = x[:, i["psi1q"]]
-            dx[:, i["psifd"]] = (efd_r - eqp - (self.Xd - self.Xdp) * (id_r - self.gd2 * (psikd + (self.Xdp - self.Xl) * id_r - eqp))) / self.Td0p
-            dx[:, i["psi1d"]] = (-psikd + eqp - (self.Xdp - self.Xl) * id_r) / self.Td0pp
-            dx[:, i["psi1q"]] = (-edp + (self.Xq - self.Xqp) * (iq_r - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_r + edp))) / self.Tq0p
-            dx[:, i["psi2q"]] = (-psikq - edp - (self.Xqp - self.Xl) * iq_r) / self.Tq0pp
-        else:
-            self._field_derivative(x, dx, id_r, iq_r, efd_r, psi_dpp[:, r], psi_qpp[:, r])
+        self._field_derivative(x, dx, id_[:, r], iq[:, r], efd[..., r], psi_dpp[:, r], psi_qpp[:, r])
         dx[:, i["delta"]] = self.omega_b * (omega - 1.0)
         dx[:, i["omega"]] = (pm / omega - te - self.D * (omega - 1.0)) / (2.0 * self.H)
         if return_aux:
@@ -765,19 +667,51 @@ class GridModel:
         sat_d, sat_q = self._saturation(psi_d, psi_q, eqp)
         return xad + sat_d, sat_q
 
+    def _exciter_outputs(self, x, dx, ctx, vt, i_m, id_, psi_dpp, psi_qpp):
+        """Efd (B|1, n_gen) of every machine: its exciter's output, each exciter's derivative written into
+        ``dx``; ``ctx.efd0`` where a machine has none."""
+        if not self.exciters:
+            return ctx.efd0
+        vabs = np.abs(vt)
+        efd = xad = None
+        for c in self.exciters:
+            if c.needs_ifd and xad is None:
+                f = self._f
+                xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
+            ph = {"vt_c": vt[:, c.owners], "it_c": i_m[:, c.owners]} if c.needs_phasors else {}
+            out = c.derivative(x, dx, ctx.vref[..., c.ref], vabs if c.all_machines else vabs[:, c.owners],
+                               xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None, **ph)
+            efd = _scatter(efd, out, c, ctx.efd0, x.shape[0])
+        return efd
+
+    def _governor_outputs(self, x, dx, ctx, omega):
+        """Pm (B|1, n_gen) of every machine: its governor's output, each governor's derivative written
+        into ``dx``; ``ctx.pm0`` where a machine has none."""
+        pm = None
+        for c in self.governors:
+            dw = (omega if c.all_machines else omega[:, c.owners]) - 1.0
+            pm = _scatter(pm, c.derivative(x, dx, ctx.p0[..., c.ref], dw), c, ctx.pm0, x.shape[0])
+        return ctx.pm0 if pm is None else pm
+
     def _field_derivative(self, x, dx, id_f, iq_f, efd_f, psi_d, psi_q):
-        """The flux derivatives of GENROU with saturation and of GENSAL (PSS/E's saturation terms, the
-        GENSAL q axis with its one damper, psi''q), in place into dx."""
+        """The flux derivatives of the field machines (GENROU with or without saturation, GENSAL with
+        its one q damper psi''q, PSS/E's saturation terms), in place into dx."""
         i = self.sl
         eqp, psikd, psikq = x[:, i["psifd"]], x[:, i["psi1d"]], x[:, i["psi2q"]]
-        xad, sat_q = self.field_current(x, id_f, psi_d, psi_q)
-        dx[:, i["psifd"]] = (efd_f - xad) / self.Td0p
+        if self._eqp_first:  # T'd0 dE'q/dt = Efd - E'q - (Xd - X'd)(...): XadIfd's terms in this order, bit for bit
+            dx[:, i["psifd"]] = (efd_f - eqp - (self.Xd - self.Xdp) * (
+                id_f - self.gd2 * (psikd + (self.Xdp - self.Xl) * id_f - eqp))) / self.Td0p
+            sat_q = None
+        else:
+            xad, sat_q = self.field_current(x, id_f, psi_d, psi_q)
+            dx[:, i["psifd"]] = (efd_f - xad) / self.Td0p
         dx[:, i["psi1d"]] = (-psikd + eqp - (self.Xdp - self.Xl) * id_f) / self.Td0pp
         ed = self._edp(x)
         if self._fr.size:
-            d_ed = (-ed + (self.Xq - self.Xqp) * (iq_f - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_f + ed))
-                    + sat_q) / self.Tq0p
-            dx[:, i["psi1q"]] = d_ed[:, self._fr]
+            d_ed = -ed + (self.Xq - self.Xqp) * (iq_f - self.gq2 * (psikq + (self.Xqp - self.Xl) * iq_f + ed))
+            if sat_q is not None:
+                d_ed = d_ed + sat_q
+            dx[:, i["psi1q"]] = (d_ed / self.Tq0p)[:, self._fr]
         # GENROU: T''q0 dpsi2q/dt = -psi2q - E'd - (X'q - Xl) Iq; GENSAL: -psi''q - (Xq - X''q) Iq (E'd = 0)
         dx[:, i["psi2q"]] = (-psikq - ed - self.xq2 * iq_f) / self.Tq0pp
 
@@ -863,13 +797,16 @@ class GridModel:
         return x[:, self.idx["omega"]] @ w / w.sum()
 
 
-def _per_machine(values, held, owners, all_machines):
-    """Controller outputs (B, n_ctrl) as a (B, n_gen) array; machines without that controller keep ``held``."""
-    if all_machines:
-        return values
-    out = np.broadcast_to(held, (values.shape[0], held.shape[-1])).copy()
-    out[:, owners] = values
-    return out
+def _scatter(acc, out, c, held, batch):
+    """The machines' outputs so far (None: none yet) with controller ``c``'s ``out`` (B, c.n) in its
+    machines' columns; ``held`` (B|1, n_gen) where no controller has written. A controller of every
+    machine gives its output as it is (then it is the only one of its group)."""
+    if c.all_machines:
+        return out
+    if acc is None:
+        acc = np.broadcast_to(held, (batch, held.shape[-1])).copy()
+    acc[:, c.owners] = out
+    return acc
 
 
 def _apply(m, e):
@@ -884,22 +821,3 @@ def _kron_last(y):
     n = y.shape[0] - 1
     yr = y[:n, :n] - np.outer(y[:n, n], y[n, :n]) / y[n, n]
     return np.linalg.inv(yr)
-
-
-def _quadratic_fit(e1, s1, e2, s2):
-    """(A, B) of PSS/E's quadratic saturation S(E) = B (E - A)^2 / E through (E1, S1) and (E2, S2)."""
-    r = np.sqrt(s1 * e1 / (s2 * e2))
-    a = (e1 - r * e2) / (1 - r)
-    return a, s2 * e2 / (e2 - a) ** 2
-
-
-def _exciter_saturation(params):
-    """(A, B) of SE(E) = B (E - A)^2 / E from the two points (E1, SE1), (E2, SE2) of each exciter."""
-    a = np.zeros(len(params))
-    b = np.zeros(len(params))
-    for k, p in enumerate(params):
-        e1, s1, e2, s2 = p["E1"], p["SE1"], p["E2"], p["SE2"]
-        if s1 <= 0 or s2 <= 0 or e1 <= 0 or e2 <= 0 or e1 == e2:
-            continue
-        a[k], b[k] = _quadratic_fit(e1, s1, e2, s2)
-    return a, b

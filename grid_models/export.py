@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .atomic import atomic_write
+from .storage import atomic_write
 from .case import GridCase
 from .io import write_dyr, write_raw
 

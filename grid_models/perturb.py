@@ -1,6 +1,6 @@
 """A deliberately wrong copy of a case: what a model-based estimator really has.
 
-``perturb_case(case, error, seed)`` multiplies, independently per machine and per load, the
+``misspecified_case(case, error, seed)`` multiplies, independently per machine and per load, the
 inertia H, all reactances of a GENROU machine (Xd, Xq, X'd, X'q, X''d, Xl by one common factor, so
 their ordering stays valid) and the load P and Q by 1 + u with u uniform in [-error, +error],
 seeded. The network and the power-flow set points of the generators are unchanged (they come
@@ -8,7 +8,7 @@ from the operator's own data); where the perturbed loads push a machine's power-
 (the slack's) beyond its governor's valve limit, that limit is widened to 1.05 times the
 output, so that the wrong model still has a valid steady state.
 
-``perturb_grid(case, mismatch, entropy)`` makes the *true* grid of a mismatch world
+``world_grid(case, mismatch, entropy)`` makes the *true* grid of a mismatch world
 (:mod:`dsebench.grid_models.worlds`): the grid a test trajectory comes from, which differs from the
 nominal case that every estimator is given. Each factor is 1 + u, u ~ U[-m, m], drawn from
 ``np.random.default_rng(np.random.SeedSequence(entropy))``, in this order, generator by generator
@@ -27,13 +27,13 @@ nominal case that every estimator is given. Each factor is 1 + u, u ~ U[-m, m], 
   down to sum to 1 where they exceed it), Z-share = the rest.
 
 Not perturbed (their records pass through unchanged): GENSAL, SEXS, EXST1, ESST3A and IEEEG1, and the
-saturation data of every machine; ``perturb_case`` perturbs GENROU and GENCLS machines only.
+saturation data of every machine; ``misspecified_case`` perturbs GENROU and GENCLS machines only.
 
 Every factor lies in [1 - m, 1 + m] with m < 1, so every positive parameter stays positive.
 The returned ``factors`` dict (JSON-able) names every drawn value, ``{"G01": {"H": ..,
 "reactances": .., "Tdo_p": .., "KA": .., "R": .., ...}, "load_16": {"P": .., "Q": .., "zip":
 [z, i, p]}, ...}``; :func:`apply_factors` rebuilds the perturbed case from the nominal one and
-those factors exactly (``perturb_grid`` uses it), and :func:`grid_model_for` builds its
+those factors exactly (``world_grid`` uses it), and :func:`grid_model_for` builds its
 ``GridModel`` with the per-bus ZIP split. m = 0 gives factors of exactly 1.0, shares (1, 0, 0)
 and the nominal parameters.
 """
@@ -52,7 +52,7 @@ from .errors import DsebenchError
 REACTANCES = ("Xd", "Xq", "Xd_p", "Xq_p", "Xd_pp", "Xl")
 
 
-def perturb_case(case: GridCase, error: float, seed: int = 0) -> GridCase:
+def misspecified_case(case: GridCase, error: float, seed: int = 0) -> GridCase:
     if not 0.0 <= error < 1.0:
         raise DsebenchError(f"model error {error} must be a fraction in [0, 1)")
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x9E27]))
@@ -155,7 +155,7 @@ def draw_factors(case: GridCase, mismatch: float, entropy) -> dict:
     return out
 
 
-def perturb_grid(case: GridCase, mismatch: float, seed_seq_entropy) -> tuple[GridCase, dict]:
+def world_grid(case: GridCase, mismatch: float, seed_seq_entropy) -> tuple[GridCase, dict]:
     """The true grid of a mismatch world: (perturbed case, factors). See the module docstring.
 
     ``seed_seq_entropy`` is the entropy of the ``np.random.SeedSequence`` (an int or a list of
@@ -175,7 +175,7 @@ def _below(lower: float, upper: float, nominal_ordered: bool) -> float:
 
 
 def apply_factors(case: GridCase, factors: dict) -> GridCase:
-    """The perturbed case: the nominal ``case`` with ``factors`` (as :func:`perturb_grid` returns) applied.
+    """The perturbed case: the nominal ``case`` with ``factors`` (as :func:`world_grid` returns) applied.
 
     Deterministic: the same nominal case and factors give the same case, parameter for parameter
     (the TGOV1 valve limits are then widened where the perturbed loads need it).
@@ -247,12 +247,12 @@ def load_shares(case: GridCase, factors: dict) -> np.ndarray:
 
 
 def grid_model_for(case: GridCase, factors: dict, **kwargs):
-    """The ``GridModel`` of a perturbed grid: ``case`` is :func:`apply_factors`'s (or :func:`perturb_grid`'s)
+    """The ``GridModel`` of a perturbed grid: ``case`` is :func:`apply_factors`'s (or :func:`world_grid`'s)
     output for these ``factors``, which give the per-bus ZIP split. Other arguments go to ``GridModel``.
     """
     from .dynamics import GridModel
 
     if not case.name.endswith("~" + factors_digest(factors)[:12]):
         raise DsebenchError(f"case {case.name!r} was not built from these factors: pass "
-                            "apply_factors(nominal_case, factors) (or perturb_grid's case)")
+                            "apply_factors(nominal_case, factors) (or world_grid's case)")
     return GridModel(case, load_model=load_shares(case, factors), **kwargs)

@@ -2,7 +2,7 @@
 
 A dataset's trajectories come from the nominal case, the very model every estimator is given.
 A *world* re-simulates the scenarios of one split on grids whose parameters differ from the
-nominal case: for each scenario its own grid, drawn by :func:`dsebench.grid_models.perturb.perturb_grid`
+nominal case: for each scenario its own grid, drawn by :func:`dsebench.grid_models.perturb.world_grid`
 at a mismatch level m (machine inertia, damping, reactances and time constants, exciter and
 governor gains and time constants, load powers and composition). The estimators still see only
 the nominal case; the test trajectories are the true grid's.
@@ -34,20 +34,20 @@ import json
 import os
 import shutil
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .atomic import atomic_write, save_npy
 from .case import GridCase
-from .dataset import Chunks, Dataset, _sha256_file, case_fingerprint, read_verified
+from .dataset import Dataset, case_fingerprint
 from .errors import DsebenchError
 from .io.loader import load_case
-from .perturb import apply_factors, check_mismatch, draw_factors, grid_model_for, perturb_grid
-from .progress import progress_bar
+from .perturb import apply_factors, check_mismatch, draw_factors, grid_model_for, world_grid
 from .simulate import Scenario, simulate, variable_table
+from .storage import (StoreCorrupt, atomic_write, built_manifest, keyed_chunks, progress_bar, read_verified,
+                      run_pool, save_npy, sha256_file)
 
 FORMAT = "dsebench-world/1"
 #: Bump when the drawing of grids or the simulation of a world changes what a build produces.
@@ -57,7 +57,7 @@ SEED_TAG = 0x6121D
 MAX_ATTEMPTS = 20
 
 
-class WorldCorrupt(DsebenchError):
+class WorldCorrupt(StoreCorrupt):
     """A world file is missing or does not match the hash in its manifest."""
 
 
@@ -65,7 +65,7 @@ class WorldCorrupt(DsebenchError):
 class World:
     """The true-grid trajectories of one split: ``X`` (n, T, n_vars) float32, row i for dataset scenario ``index[i]``.
 
-    ``factors[i]`` is the grid of row i (as :func:`dsebench.grid_models.perturb.perturb_grid` returns it);
+    ``factors[i]`` is the grid of row i (as :func:`dsebench.grid_models.perturb.world_grid` returns it);
     ``attempts[i]`` how many draws it took (1: the first was kept); ``n_redrawn`` the draws
     skipped over all rows; ``redraws`` each skipped draw with its reason.
     """
@@ -145,7 +145,7 @@ def _world_scenario(case_name: str, mismatch: float, seed: int, sid: int, scenar
     redraws = []
     for attempt in range(MAX_ATTEMPTS):
         try:
-            case, factors = perturb_grid(nominal, mismatch, [seed, SEED_TAG, sid, attempt])
+            case, factors = world_grid(nominal, mismatch, [seed, SEED_TAG, sid, attempt])
             X, stable, finite = _simulate_flags(case, factors, scenario, sim)
         except (DsebenchError, np.linalg.LinAlgError) as exc:
             reason = f"{type(exc).__name__}: {exc}"
@@ -270,7 +270,7 @@ def _write_world(out, ds, key, m, seed, split, ids, X, factors, attempts, redraw
     for name, writer in (("X.npy", lambda p: save_npy(p, X)),
                          ("grid_params.json", lambda p: Path(p).write_text(json.dumps(params, indent=1)))):
         atomic_write(out / name, writer)
-        files[name] = _sha256_file(out / name)
+        files[name] = sha256_file(out / name)
     world_hash = hashlib.sha256((key + "".join(files[k] for k in sorted(files))).encode()).hexdigest()
     manifest = {
         "format": FORMAT,
@@ -290,50 +290,6 @@ def _write_world(out, ds, key, m, seed, split, ids, X, factors, attempts, redraw
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     atomic_write(out / "manifest.json", lambda p: Path(p).write_text(json.dumps(manifest, indent=2)))
-
-
-def run_pool(pool, fn, calls, done) -> None:
-    """``fn(*args)`` for every ``args`` of ``calls`` on ``pool``, each result handed to ``done`` (which
-    keeps it on disk) as it finishes. On a failure the calls not yet started are cancelled and the
-    first failure raised, after every call that finished beside it was handed on: a failure must
-    not lose a finished result."""
-    pending = {pool.submit(fn, *args) for args in calls}
-    try:
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            error = None
-            for fut in finished:
-                if fut.exception() is not None:
-                    error = error or fut.exception()
-                else:
-                    done(fut.result())
-            if error is not None:
-                raise error
-    except BaseException:
-        for fut in pending:
-            fut.cancel()
-        raise
-
-
-def keyed_chunks(out: Path, key: str) -> Chunks:
-    """The finished scenarios of an interrupted build of ``key`` in ``out/chunks`` (those of another
-    build, another version or dataset, are discarded)."""
-    chunks = Chunks(out)
-    stamp = chunks.dir / "KEY"
-    if stamp.exists() and stamp.read_text().strip() != key:
-        shutil.rmtree(chunks.dir)
-        chunks = Chunks(out)
-    if not stamp.exists():
-        atomic_write(stamp, lambda p: Path(p).write_text(key))
-    return chunks
-
-
-def built_manifest(out: Path) -> dict:
-    """The manifest of a world directory built before ({} if there is none or it is unreadable)."""
-    try:
-        return json.loads((Path(out) / "manifest.json").read_text())
-    except (OSError, ValueError):
-        return {}
 
 
 def world_provenance(ds: Dataset, X: np.ndarray, names: list, sim: dict) -> dict:

@@ -136,3 +136,36 @@ def test_the_public_api_is_reexported():
     from dsebench.grid_models import load_case
 
     assert Estimator is Base and check_estimator is check and callable(load_suite) and callable(load_case)
+
+
+def test_the_grid_model_is_short_functions_and_special_cases_no_controller():
+    """No function of grid_models/dynamics.py above 80 lines, and no exciter or governor model named in
+    its code (docstrings and comments aside): they are all devices of grid_models/controllers.py."""
+    from dsebench.grid_models.controllers import BY_MODEL
+
+    tree = ast.parse((ROOT / "grid_models" / "dynamics.py").read_text())
+    long = [(f.name, f.end_lineno - f.lineno + 1) for f in ast.walk(tree)
+            if isinstance(f, ast.FunctionDef) and f.end_lineno - f.lineno + 1 > 80]
+    assert long == []
+    docstrings = {id(n.body[0].value) for n in ast.walk(tree)
+                  if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef)) and n.body
+                  and isinstance(n.body[0], ast.Expr) and isinstance(n.body[0].value, ast.Constant)}
+    named = [c.value for c in ast.walk(tree) if isinstance(c, ast.Constant) and isinstance(c.value, str)
+             and id(c) not in docstrings and any(m in c.value for m in BY_MODEL)]
+    assert named == []
+
+
+def test_controller_parameters_are_read_only_as_declared():
+    import numpy as np
+
+    from dsebench.grid_models.controllers import CONTROLLERS, IEEET1
+    from dsebench.grid_models.io import load_case
+
+    case = load_case("ieee39")
+    recs = [r for r in case.dynamics if r.model == "IEEET1"]
+    dev = IEEET1(np.arange(len(recs)), recs, [f"G{k}" for k in range(len(recs))])
+    assert dev.param("KA").shape == (len(recs),) and (dev.param("TB", 0.0) == 0).all()  # IEEEX1's, defaulted
+    with pytest.raises(KeyError, match="'KAA' is not a parameter of IEEET1, IEEEX1"):
+        dev.param("KAA")
+    for cls in CONTROLLERS:  # every class declares what it simulates, in DYR order
+        assert cls.specs and all(s.group == cls.group for s in cls.specs)

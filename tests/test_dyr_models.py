@@ -62,7 +62,7 @@ def _saturated(s1=0.1, s12=0.4, buses=None):
 def test_saturation_is_an_equilibrium_and_needs_more_field_current():
     plain = GridModel(load_case("ieee39"))
     sat = GridModel(_saturated())
-    assert not sat._plain and plain._plain
+    assert not sat._eqp_first and plain._eqp_first
     op, _ = _assert_equilibrium(sat)
     op0 = plain.operating_point()
     # the same power flow, the same terminal voltages: a saturated machine needs a larger Efd
@@ -85,7 +85,7 @@ def test_the_saturation_curve_passes_through_s10_and_s12():
 
 def test_zero_saturation_keeps_the_old_path_and_bad_data_is_refused():
     m = GridModel(_saturated(0.0, 0.0))
-    assert m._plain
+    assert m._eqp_first
     a = simulate(m, [FAULT], duration=1.0).full_state()
     b = simulate(GridModel(load_case("ieee39")), [FAULT], duration=1.0).full_state()
     np.testing.assert_array_equal(a, b)
@@ -152,7 +152,7 @@ def test_ieeeg1_rests_and_sits_on_its_droop_line():
     # a droop equilibrium by hand: omega = 1 + dw, GV = P0 - K dw and every stage at GV
     dw = -2e-3
     x = op.x0[None].copy()
-    c = m.controllers[0]
+    c = m.controller("IEEEG1")
     gv = op.p0 - c.K * dw
     x[0, m.idx["omega"]] = 1.0 + dw
     x[0, m.idx["g1_ll"]] = dw
@@ -177,7 +177,7 @@ def test_ieeeg1_valve_is_rate_limited_and_a_trip_settles_on_the_droop():
     x_end = res.states[0, -1]
     w = x_end[m.idx["omega"]]
     assert np.ptp(w) < 1e-6 and abs(w.mean() - 1) > 1e-5
-    c = m.controllers[0]
+    c = m.controller("IEEEG1")
     pm = c.derivative(x_end[None], np.empty((1, m.n_states)), op.p0[None], w[None] - 1.0)[0]
     np.testing.assert_allclose(pm, op.pm0 - c.K * (c.K1 + c.K3 + c.K5 + c.K7) * (w - 1), atol=1e-5)
 
@@ -225,7 +225,7 @@ def _one(cls, params):
 
 def test_sexs_step_response_follows_lead_lag_and_lag():
     m = GridModel(_with("SEXS", "exciter", SEXS_P, (30, 32, 35)))
-    assert len(m.idx["sexs_efd"]) == 3 and m.n_exc == 7
+    assert len(m.idx["sexs_efd"]) == 3 and m.n_exc == 10 and m.controller("IEEET1").n == 7
     _assert_equilibrium(m)
     res = simulate(m, [FAULT], duration=3.0)
     assert res.stable[0] and res.finite[0]
@@ -279,7 +279,7 @@ def test_esst3a_rests_on_ieee39_with_potential_and_compound_sources():
         m = GridModel(_with("ESST3A", "exciter", p, (31, 33, 36)))
         assert len(m.idx["st3_vm"]) == 3 and len(m.idx["st3_vr"]) == (3 if p["TA"] > 0 else 0)
         op, ctx = _assert_equilibrium(m)
-        c = m.controllers[0]
+        c = m.controller("ESST3A")
         # at rest Efd = VB VM, VB = min(VE FEX(KC Efd / VE), VBMAX), VE from the terminal's V and I phasors
         _, (vt, (e, *_)) = m.derivative(op.x0[None], ctx, return_aux=True)
         o = c.owners
@@ -391,7 +391,7 @@ def test_a_controller_state_held_at_its_limit_has_a_zero_jacobian_row(block):
         y = proc.y0()
         if block == "g1_gv":  # the valve at PMIN; a large speed rise closes it further, a small one lets it open
             y[j] = lo[0] + 3e-9
-            g1 = m.controllers[-1]
+            g1 = m.controller("IEEEG1")
             # K dw = 4 above any P0 (closing), or 0.1 below this valve's P0 (opening at 0.4 p.u./s < UO)
             dw = 0.2 if out else (ctx.p0[0, g1.ref.start] - 0.1) / G1_P["K"]
             y[m.idx["omega"][g1.owners[0]]] = 1.0 + dw

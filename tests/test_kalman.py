@@ -12,7 +12,7 @@ from dsebench.estimators.kalman import EKF, UKF
 from dsebench.estimators.kalman_core import BatchUKF, ekf_predict, ekf_update, guarded_sqrt, make_ekf, make_points
 from dsebench.estimators.observability import analyse
 from dsebench.estimators.testing import check_data, check_estimator
-from dsebench.grid_models.perturb import perturb_case
+from dsebench.grid_models.perturb import misspecified_case
 from dsebench.grid_models.pmu import PMUModel, channel_names, measure
 
 
@@ -97,7 +97,7 @@ def test_jacobian_of_a_state_within_eps_of_its_limit(proc, inward):
     m = proc.m
     j = np.arange(proc.n)[m.sl["p1"]][0]
     y = proc.y0()
-    y[j] = m.VMIN[0] + 3e-9
+    y[j] = m.controller("TGOV1").VMIN[0] + 3e-9
     # the valve's derivative is (P0 - dw/R - p1)/T1: a speed of 1 +- 0.01 points it out or in
     y[m.sl["omega"].start] = 0.99 if inward else 1.01
     ctx = proc.ctx_after(0.0)
@@ -109,7 +109,7 @@ def test_jacobian_of_a_state_within_eps_of_its_limit(proc, inward):
         yj[j] += 1e-4
         slope = (proc.rhs(yj[None], ctx)[0] - f0) / 1e-4
         np.testing.assert_allclose(A[:, j], slope, atol=1e-3 * np.abs(slope).max())
-        assert A[j, j] == pytest.approx(-1.0 / m.T1[0], rel=1e-4)
+        assert A[j, j] == pytest.approx(-1.0 / m.controller("TGOV1").T1[0], rel=1e-4)
     else:
         assert not A[j].any()
     F = proc.transition(y, 0.0, 0.02)
@@ -187,11 +187,11 @@ def test_divergence_is_recorded_not_raised():
 def test_perturbed_model_and_unknown_topology_run():
     d = check_data()
     case = d.problem.grid.case
-    wrong = perturb_case(case, 0.05, seed=1)
+    wrong = misspecified_case(case, 0.05, seed=1)
     h = [r.params["H"] for r in case.dynamics if r.model == "GENROU"]
     h2 = [r.params["H"] for r in wrong.dynamics if r.model == "GENROU"]
     assert all(abs(b / a - 1) <= 0.05 for a, b in zip(h, h2)) and h != h2
-    assert perturb_case(case, 0.05, seed=1).dynamics == wrong.dynamics  # seeded
+    assert misspecified_case(case, 0.05, seed=1).dynamics == wrong.dynamics  # seeded
     unknown = EventInfo("none", d.test.events[0].outages)  # the pre-fault network throughout
     for est, told in ((EKF(model_error=0.05, model_seed=1), d.test.events[0]), (UKF(), unknown)):
         X_hat = est.fit(d.problem, d.train).estimate(d.test.Z[0], told)

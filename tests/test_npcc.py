@@ -54,6 +54,19 @@ def test_npcc_without_its_files_is_a_clean_cli_error(tmp_path, monkeypatch, caps
     assert "DSEBENCH_NPCC_DIR" in err and "Traceback" not in err
 
 
+def test_list_suites_without_npcc_files_lists_the_rest_and_says_why(tmp_path, monkeypatch, capsys):
+    """A plain install (no ANDES) still lists every suite: npcc's as not runnable here, with the reason."""
+    import json
+
+    from dsebench.bench.cli import main
+
+    monkeypatch.setenv("DSEBENCH_NPCC_DIR", str(tmp_path))  # a directory without npcc's files
+    assert main(["list", "suites", "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["npcc-pmu-count"]["cells"] is None and "DSEBENCH_NPCC_DIR" in rows["npcc-pmu-count"]["description"]
+    assert rows["smoke"]["cells"] > 0
+
+
 def test_npcc_layouts_follow_its_own_tables(npcc_dir):
     from dsebench.grid_models.layouts import A_COUNTS_NPCC, B_CLUSTERS_NPCC, named_layouts
     from dsebench.grid_models.shortcircuit import short_circuit_power

@@ -62,14 +62,14 @@ def test_speeds_return_and_coi_settles_on_droop(model):
     # every governor sits on its droop line: Pm = P0 - (w - 1)/R
     op = model.operating_point()
     pm = x_end[model.idx["x2"]]
-    np.testing.assert_allclose(pm, op.p0 - (w - 1) / model.R, atol=1e-5)
+    np.testing.assert_allclose(pm, op.p0 - (w - 1) / model.controller("TGOV1").R, atol=1e-5)
     # and the common frequency is what the droops need to cover the change in electrical load
     ctx = model.context([(op, Topology(outages=frozenset({"26-29"})))])
     _, (vt, (e, *_)) = model.derivative(x_end[None], ctx, return_aux=True)
     pe_end = np.sum(((vt * np.conj((e - vt) / (1j * model.xpp_sys))).real)[0])
     # in steady state Pm = omega * Te (the swing equation balances torques) and Te = Pe here
     dp = w * pe_end - np.sum(op.pm0 * model.mbase_ratio)
-    assert w - 1 == pytest.approx(-dp / np.sum(model.mbase_ratio / model.R), rel=1e-3)
+    assert w - 1 == pytest.approx(-dp / np.sum(model.mbase_ratio / model.controller("TGOV1").R), rel=1e-3)
     assert abs(w - 1) > 1e-5  # the trip changed the load: a real test of the droop
 
 

@@ -11,7 +11,7 @@ from dsebench.grid_models.dataset import build_dataset, preset_spec
 from dsebench.grid_models.dynamics import Fault, GridModel
 from dsebench.grid_models.errors import DsebenchError
 from dsebench.grid_models.perturb import (GENROU_FACTORS, IEEET1_FACTORS, TGOV1_FACTORS, apply_factors, grid_model_for,
-                                 load_names, load_shares, perturb_grid)
+                                 load_names, load_shares, world_grid)
 from dsebench.grid_models.simulate import Scenario, simulate
 from dsebench.grid_models.worlds import WorldCorrupt, build_world, load_world
 
@@ -54,7 +54,7 @@ def world(small):
 
 # ---- the perturbed grid -------------------------------------------------------------------
 def test_zero_mismatch_is_the_nominal_grid(ieee39):
-    case, factors = perturb_grid(ieee39, 0.0, [0, 1, 2])
+    case, factors = world_grid(ieee39, 0.0, [0, 1, 2])
     assert [r.params for r in case.dynamics] == [r.params for r in ieee39.dynamics]
     assert case.loads == ieee39.loads and case.branches == ieee39.branches
     for name, entry in factors.items():
@@ -64,7 +64,7 @@ def test_zero_mismatch_is_the_nominal_grid(ieee39):
 
 
 def test_factors_laws_and_names(ieee39):
-    case, factors = perturb_grid(ieee39, M, [7, 0x6121D, 3, 0])
+    case, factors = world_grid(ieee39, M, [7, 0x6121D, 3, 0])
     gens = [g.name for g in ieee39.generators]
     assert set(factors) == set(gens) | set(load_names(ieee39)) and "load_16" in factors
     json.dumps(factors)  # JSON-able
@@ -87,12 +87,12 @@ def test_factors_laws_and_names(ieee39):
         if r.model == "TGOV1":
             assert r.params["R"] == n["R"] * factors[g]["R"] and r.params["T2"] < r.params["T3"]
     # the same entropy, the same grid; another entropy, another grid
-    assert perturb_grid(ieee39, M, [7, 0x6121D, 3, 0])[1] == factors
-    assert perturb_grid(ieee39, M, [8, 0x6121D, 3, 0])[1] != factors
+    assert world_grid(ieee39, M, [7, 0x6121D, 3, 0])[1] == factors
+    assert world_grid(ieee39, M, [8, 0x6121D, 3, 0])[1] != factors
 
 
 def test_stored_factors_rebuild_the_grid_exactly(ieee39):
-    case, factors = perturb_grid(ieee39, 0.3, [1, 2, 3])
+    case, factors = world_grid(ieee39, 0.3, [1, 2, 3])
     again = apply_factors(ieee39, json.loads(json.dumps(factors)))
     assert again == case
 
@@ -102,7 +102,7 @@ def test_orderings_kept_and_zero_stays_zero(ieee39):
     dyn = [dataclasses.replace(r, params={**r.params, "KE": 0.0}) if r.model == "IEEET1" else r
            for r in ieee39.dynamics]
     nominal = dataclasses.replace(ieee39, dynamics=dyn)
-    _, factors = perturb_grid(nominal, 0.5, [0])
+    _, factors = world_grid(nominal, 0.5, [0])
     factors[g.name].update({"T2": 1.9, "T3": 0.2, "Tdo_p": 0.01, "Tdo_pp": 1.9, "KE": 1.4})
     case = apply_factors(nominal, factors)
     gov, mach, exc = (case.dynamic(case.generators[0], k).params for k in ("governor", "machine", "exciter"))
@@ -114,13 +114,13 @@ def test_orderings_kept_and_zero_stays_zero(ieee39):
 @pytest.mark.parametrize("bad", [1.0, -0.1, float("nan"), "x"])
 def test_mismatch_out_of_range(ieee39, small, bad):
     with pytest.raises(DsebenchError, match=f"mismatch {bad!r}"):
-        perturb_grid(ieee39, bad, [0])
+        world_grid(ieee39, bad, [0])
     with pytest.raises(DsebenchError, match="mismatch"):
         build_world(small, bad)
 
 
 def test_grid_model_for_refuses_other_factors(ieee39):
-    _, factors = perturb_grid(ieee39, M, [0])
+    _, factors = world_grid(ieee39, M, [0])
     with pytest.raises(DsebenchError, match="not built from these factors"):
         grid_model_for(ieee39, factors)
 

@@ -2,7 +2,8 @@
 
 A record is ``IBUS 'MODEL' ID  p1 p2 ... /``; it may span several lines and
 ends at the ``/``. The parameters of each supported model, in DYR order, are
-declared in :mod:`dsebench.grid_models.dynamic_models`.
+declared in :mod:`dsebench.grid_models.model_specs` (machines) and :mod:`dsebench.grid_models.controllers`
+(exciters, governors), listed by :mod:`dsebench.grid_models.dyr_models`.
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..case import DynamicRecord
-from ..dynamic_models import MODELS, check_params
+from ..dyr_models import MODELS
+from ..model_specs import check_params
 from ..errors import CaseFormatError
 from ._tokens import split_fields, to_float, to_int, unquote
 
