@@ -23,7 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # results (tables, plots, comparisons: a new table layout must not recompute a sweep), not the
 # suites (a cell hashes its own parameters), not docs, tests or leaderboards.
 SOURCE_PACKAGES = ("grid_models", "estimators", "bench")
-SOURCE_EXCLUDE = ("bench/perf", "bench/leaderboard.py", "bench/plots.py", "bench/report.py", "bench/compare.py")
+SOURCE_EXCLUDE = ("bench/perf", "bench/leaderboard.py", "bench/plots.py", "bench/report.py", "bench/compare.py",
+                  "bench/evidence.py", "bench/stats.py")
 CASE_DATA = "grid_models/cases"
 
 

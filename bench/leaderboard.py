@@ -170,22 +170,141 @@ def _points(ok: pd.DataFrame):
     return sorted(ok.groupby(AXES, sort=True), key=lambda kv: (kv[0][0] != "dsebench",) + tuple(kv[0]))
 
 
-def metric_table(df: pd.DataFrame, metric: str) -> list[tuple[str, str]]:
-    """(title, markdown) per world and point of the other axes: rows estimators, columns layouts."""
+def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str, str]]:
+    """(title, markdown) per world and point of the other axes: rows estimators, columns layouts.
+
+    With ``evidence`` (:class:`dsebench.bench.evidence.Evidence`, ℓ2,rel only) each cell carries its
+    95 % bootstrap interval, the best row of a column is bold only where it beats the runner-up
+    at the Holm-corrected 5 % level, and the lines under the table name the ties and the table's
+    resolving power."""
     df = normalise(df)
     ok = df[df["status"] == "ok"]
     out = []
     if ok.empty:
         return out
+    with_ci = evidence is not None and metric == "l2rel"
     for point, part in _points(ok):
+        title = point_title(dict(zip(AXES, point)))
         layouts = _layout_order(part["layout"])
         rows = []
         for est, kind in _ordered(part):
             sub = part[part["estimator"] == est]
-            rows.append([_row_label(est, kind)] + [_fmt(sub[sub["layout"] == lay][metric].tolist()) for lay in layouts])
-        out.append((point_title(dict(zip(AXES, point))), tabulate(rows, headers=["estimator"] + layouts,
-                                                                   tablefmt="github")))
+            cells = []
+            for lay in layouts:
+                at = sub[sub["layout"] == lay]
+                text = _fmt(at[metric].tolist())
+                if with_ci and len(at) and text != "–":
+                    ci = evidence.interval(at["key"].iloc[0])
+                    text += f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else " (n too small)"
+                    col = evidence.columns.get((title, lay))
+                    if col is not None and col.wins and col.best == est and col.runner_up is not None:
+                        text = f"**{text}**"
+                cells.append(text)
+            rows.append([_row_label(est, kind)] + cells)
+        text = tabulate(rows, headers=["estimator"] + layouts, tablefmt="github", disable_numparse=True)
+        if with_ci:
+            text += "\n\n" + _ties_and_power(evidence, title, layouts)
+        out.append((title, text))
     return out
+
+
+def _ties_and_power(evidence, title, layouts) -> str:
+    """The lines under an ℓ2,rel table: where the best row ties, and how many wins a difference needs."""
+    cols = [(lay, c) for lay in layouts if (c := evidence.columns.get((title, lay))) is not None
+            and c.runner_up is not None]
+    ties = [f"{lay}: {' ≈ '.join(c.tied)}" for lay, c in cols if c.tested and not c.wins]
+    untested = [lay for lay, c in cols if not c.tested]
+    lines = []
+    if ties:
+        lines.append("Tied (the best row does not beat these at the Holm-corrected 5 % level): " + "; ".join(ties) + ".")
+    if untested:
+        lines.append(f"Not tested (fewer than 5 paired scenarios): {', '.join(untested)}; no row is called best there.")
+    if cols and not ties and not untested:
+        lines.append("Every column's best row beats its runner-up at the Holm-corrected 5 % level (bold).")
+    n = evidence.n_scenarios.get(title, 0)
+    if n:
+        need = _wins_needed(n)
+        lines.append(f"Resolving power: {n} paired test scenarios; a sign test needs {need} wins of {n} for a "
+                     "difference at 5 %." if need else f"Resolving power: {n} paired test scenarios are too few "
+                     "for any difference at 5 %.")
+    return "\n".join(lines)
+
+
+def _wins_needed(n):
+    from .stats import wins_needed
+
+    return wins_needed(n)
+
+
+def verdict(df: pd.DataFrame, evidence) -> list[str]:
+    """The board's opening lines: per world (the real grid's first) and layout, the best deployable
+    estimator or tied set with its interval, the runner-up and the corrected p; at most 40 lines."""
+    df = normalise(df)
+    ok = df[df["status"] == "ok"]
+    points = sorted(_points(ok), key=lambda kv: (not _is_real(dict(zip(AXES, kv[0]))),))
+    layouts = _layout_order(ok["layout"])
+    rows, legend = [], []
+    for i, (point, part) in enumerate(points, 1):
+        title = point_title(dict(zip(AXES, point)))
+        legend.append(f"W{i}: {title}")
+        best_row, second_row = [f"W{i} best"], [f"W{i} runner-up, p"]
+        for lay in layouts:
+            col = evidence.columns.get((title, lay)) if evidence is not None else None
+            if col is None:
+                best_row.append("–")
+                second_row.append("–")
+                continue
+            at = part[(part["layout"] == lay) & (part["estimator"] == col.best)]
+            ci = evidence.interval(at["key"].iloc[0]) if len(at) else None
+            name = col.best if col.wins or col.runner_up is None else " ≈ ".join(col.tied)
+            value = _num(col.means[col.best]) + (f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else " (n too small)")
+            best_row.append(f"**{name}** {value}" if col.wins else f"{name} {value}")
+            p = col.p_runner_up
+            second_row.append(("–" if col.runner_up is None else
+                               f"{col.runner_up} {_num(col.means[col.runner_up])}, p = {_p(p)}" if col.tested else
+                               f"{col.runner_up} {_num(col.means[col.runner_up])}, not tested"))
+        rows += [best_row, second_row]
+    head = ["Best deployable estimator per world (W) and layout: mean ℓ2,rel [%] with its 95 % bootstrap interval "
+            "over the test scenarios; **bold** where it beats the runner-up (paired Wilcoxon, Holm-corrected "
+            "p < 0.05), A ≈ B where they tie. p: the runner-up against the best.", ""]
+    return head + tabulate(rows, headers=["world"] + layouts, tablefmt="github", disable_numparse=True).splitlines() \
+        + [""] + legend
+
+
+def _p(p) -> str:
+    if p is None or not np.isfinite(p):
+        return "–"
+    return f"{p:.2g}" if p >= 1e-3 else f"{p:.0e}"
+
+
+def _is_real(p: dict) -> bool:
+    return bool((float(p["mismatch"]) or p.get("simulator", "dsebench") != "dsebench") and p["events"] == "breakers")
+
+
+def phase_table(df: pd.DataFrame) -> str | None:
+    """Mean ℓ2,rel [%] per phase (pre-fault, fault-on, the first second after clearing, settled) in the
+    real grid's world(s): who loses where. Rows estimator and layout; None without phase scores."""
+    from .metrics import PHASES
+
+    cols = [f"phase_l2rel_{ph}" for ph in PHASES]
+    df = normalise(df)
+    ok = df[(df["status"] == "ok")]
+    if not set(cols) <= set(ok.columns):
+        return None
+    real = ok[[_is_real(r) for _, r in ok.iterrows()]]
+    if real.empty:
+        return None
+    rows = []
+    for point, part in _points(real):
+        for est, kind in _ordered(part):
+            if kind == "floor":
+                continue
+            for lay in _layout_order(part[part["estimator"] == est]["layout"]):
+                at = part[(part["estimator"] == est) & (part["layout"] == lay)]
+                rows.append([_row_label(est, kind), lay, _short_point(at.iloc[0])] + [_fmt(at[c].tolist()) for c in cols]
+                            + [_fmt(at["l2rel"].tolist())])
+    return tabulate(rows, headers=["estimator", "layout", "world; noise", *[ph.replace("_", " ") for ph in PHASES],
+                                   "all"], tablefmt="github", disable_numparse=True)
 
 
 def best_table(df: pd.DataFrame, metric: str = "l2rel") -> list[tuple[str, str]]:
@@ -356,11 +475,67 @@ def latency_table(df: pd.DataFrame) -> str:
 
 
 def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),
-           rebuilt_by: str | None = None) -> str:
-    """The leaderboard markdown; ``command`` reproduces the results, ``rebuilt_by`` (if any) rebuilt this file."""
+           rebuilt_by: str | None = None, evidence=None, detail: str | None = None) -> str:
+    """The leaderboard markdown; ``command`` reproduces the results, ``rebuilt_by`` (if any) rebuilt this file.
+
+    The verdict first (with ``evidence``: :func:`verdict`, at most 40 lines), then its figures, the
+    ℓ2,rel tables with intervals and ties, the real grid's phases; the rest is on the detail page
+    ``detail`` (:func:`render_detail`), which this board links."""
     df = normalise(df)
-    env = {k[4:]: df[k].iloc[0] for k in df.columns if k.startswith("env_")}
     parts = [f"# Leaderboard: {suite_name}", ""]
+    if evidence is not None:
+        parts += ["## Verdict", ""] + verdict(df, evidence) + [""]
+    figures = [p for p in plots if p.endswith(("error-vs-pmus.png", "distribution.png"))]
+    for p in figures:
+        parts += [f"![{p}]({p})", ""]
+    parts += _worlds_header(df)
+    best = dict(best_table(df))
+    for title, table in metric_table(df, "l2rel", evidence):
+        parts += [f"## Mean ℓ2,rel [%] ({title})", "", table, ""]
+        if title in best:
+            parts += ["Best deployable estimator per layout, and its margin over the linear baseline:", "",
+                      best[title], ""]
+    phases = phase_table(df)
+    if phases:
+        parts += ["## Mean ℓ2,rel [%] per phase in the real grid's world: who loses where", "",
+                  "Phases from each scenario's own fault and clearing times (`docs/metrics.md`): pre-fault, "
+                  "fault-on (fault to clearing), the first second after clearing, settled (the rest).", "",
+                  phases, ""]
+    if detail:
+        parts += [f"Detail: [{detail}]({detail}): ℓ2,rel of Δx, per variable class, the searches' choices, "
+                  "observability, failures, latency and fit time, and the other figures.", ""]
+    return "\n".join(parts + _footer(df, command, rebuilt_by))
+
+
+def render_detail(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),
+                  rebuilt_by: str | None = None, board: str | None = None) -> str:
+    """The detail page that a board links: Δx tables, per class, searches, observability,
+    failures, latency and the figures the board does not show."""
+    df = normalise(df)
+    parts = [f"# Leaderboard detail: {suite_name}", ""]
+    if board:
+        parts += [f"The verdict, intervals and paired tests: [{board}]({board}).", ""]
+    parts += _worlds_header(df)
+    for title, table in metric_table(df, "l2rel_dx"):
+        parts += [f"## Mean ℓ2,rel of Δx [%] ({title})", "", table, ""]
+    parts += ["## ℓ2,rel [%] per variable class", "", class_table(df), ""]
+    search = search_table(df)
+    if search:
+        parts += ["## Configurations chosen on the validation split, and the search's cost", "", search, ""]
+    obs = observability_table(df)
+    if obs:
+        parts += ["## Observability of each layout (linearised, at the pre-fault operating point)", "", obs, ""]
+    parts += ["## Failures: divergences, lost tracks, time to recover after clearing", "", failure_table(df), ""]
+    parts += ["## Per-step latency (one streaming step, against the 20 ms PMU frame) and fit time", "",
+              latency_table(df), ""]
+    for p in plots:
+        if not p.endswith(("error-vs-pmus.png", "distribution.png")):
+            parts += [f"![{p}]({p})", ""]
+    return "\n".join(parts + _footer(df, command, rebuilt_by))
+
+
+def _worlds_header(df) -> list[str]:
+    parts = []
     worlds = sorted({(s != "dsebench", s, float(m), str(e)) for s, m, e in
                      zip(df["simulator"], df["mismatch"], df["events"])})
     parts.append("Worlds: " + "; ".join(f"**{world_name(m, e, s)}**" for _, s, m, e in worlds) +
@@ -386,44 +561,29 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     parts.append(f"{len(df) - n_floor - n_gap} cells" + (f" and {n_floor} floor rows" if n_floor else "")
                  + (f" and {n_gap} sim-to-sim gap rows" if n_gap else "") + f"; scored on {int(n_test.max()) if len(n_test) else 0} test scenarios of the "
                  f"dataset {str(df['dataset_hash'].dropna().iloc[0])[:16] if df['dataset_hash'].notna().any() else '?'}"
-                 f"; ℓ2,rel as defined in `docs/metrics.md` (mean over {_variables_phrase(df)}, ± std over seeds).")
+                 f"; ℓ2,rel as defined in `docs/metrics.md` (mean over {_variables_phrase(df)}, ± std over seeds; "
+                 "[low, high]: the 95 % bootstrap interval over the test scenarios).")
     parts.append("")
-    best = dict(best_table(df))
     parts += ["Rows: estimators; *(baseline)*: what every estimator must beat (`mean`: the training mean; "
               "`linear`: ridge regression on SHRED's lag window); *floor*: the truth projected onto the SVD "
               f"basis, what no decoder to that basis can beat (not an estimator, never ranked); *({KNOWN})*: a "
               "Kalman filter given the exact grid and the fault, a reference rather than a deployable estimator. "
               "See `docs/estimators.md`.", ""]
-    for title, table in metric_table(df, "l2rel"):
-        parts += [f"## Mean ℓ2,rel [%] ({title})", "", table, ""]
-        if title in best:
-            parts += ["Best deployable estimator per layout, and its margin over the linear baseline:", "",
-                      best[title], ""]
-    for title, table in metric_table(df, "l2rel_dx"):
-        parts += [f"## Mean ℓ2,rel of Δx [%] ({title})", "", table, ""]
-    parts += ["## ℓ2,rel [%] per variable class", "", class_table(df), ""]
-    search = search_table(df)
-    if search:
-        parts += ["## Configurations chosen on the validation split, and the search's cost", "", search, ""]
-    obs = observability_table(df)
-    if obs:
-        parts += ["## Observability of each layout (linearised, at the pre-fault operating point)", "", obs, ""]
-    parts += ["## Failures: divergences, lost tracks, time to recover after clearing", "", failure_table(df), ""]
-    parts += ["## Per-step latency (one streaming step, against the 20 ms PMU frame) and fit time", "",
-              latency_table(df), ""]
-    for p in plots:
-        parts += [f"![{p}]({p})", ""]
+    return parts
+
+
+def _footer(df, command, rebuilt_by) -> list[str]:
+    env = {k[4:]: df[k].iloc[0] for k in df.columns if k.startswith("env_")}
     dirty = " (dirty)" if env.get("dirty") else ""
     commit = f"Commit `{env.get('commit', '?')}`{dirty}"
     if "env_commit" in df.columns and df["env_commit"].nunique() > 1:  # rows added to a board by a later run
         commit = "Cells from commits " + "; ".join(
             f"`{c}`{' (dirty)' if part['env_dirty'].astype(bool).any() else ''}: {', '.join(_est_order(part))}"
             for c, part in df.groupby("env_commit", sort=False))
-    parts += ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
-              f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
-              f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
-              f", filterpy {env.get('version_filterpy', '?')}."
-              + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
-              f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
-                                           if rebuilt_by else ""), ""]
-    return "\n".join(parts)
+    return ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
+            f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
+            f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
+            f", filterpy {env.get('version_filterpy', '?')}."
+            + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
+            f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
+                                         if rebuilt_by else ""), ""]

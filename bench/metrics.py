@@ -181,3 +181,116 @@ def recovery(X, X_hat, clear_frame, dt, *, band=0.2) -> dict:
         "n_scored": int(scored.sum()),
         "per_scenario": {"lost_track": lost, "diverged": diverged, "time_to_recover_s": ttr, "ratio": ratio},
     }
+
+
+# ---- per scenario and per phase ------------------------------------------------------------------
+#: the phases of a fault scenario, from its own fault and clearing times (docs/metrics.md)
+PHASES = ("pre_fault", "fault_on", "first_second", "settled")
+#: "all" (every frame) and the phases: what a per-scenario score may be over
+SPANS = ("all",) + PHASES
+
+
+def check_phase(name: str) -> str:
+    """``name`` if it is a span ("all" or a phase), else a ValueError naming the allowed ones."""
+    if name not in SPANS:
+        raise ValueError(f"unknown phase {name!r} (phases: {', '.join(SPANS)})")
+    return name
+
+
+def phase_frames(t_fault, t_clear, dt: float, T: int) -> np.ndarray:
+    """(n, 3) frame bounds of each scenario's phases: the first frame after the fault's inception,
+    the first after its clearing (as :func:`recovery`'s ``clear_frame``), and the first after the
+    second that follows clearing; each clipped to [0, T]. Frame k is the sample at k dt. A scenario
+    without a fault (``t_fault`` None or NaN) is pre-fault throughout; one never cleared stays fault-on."""
+    def first_after(t):
+        t = np.array([np.nan if v is None else v for v in np.atleast_1d(t)], dtype=float)
+        return np.where(np.isnan(t), T, np.floor(np.nan_to_num(t) / dt + 1e-9) + 1)
+
+    f = first_after(t_fault)
+    c = np.where(np.isnan(np.array([np.nan if v is None else v for v in np.atleast_1d(t_clear)], float)), T,
+                 first_after(t_clear))
+    c = np.maximum(c, f)
+    s = np.where(c < T, c + round(1.0 / dt), T)
+    return np.clip(np.stack([f, c, s], axis=1), 0, T).astype(int)
+
+
+def phase_masks(bounds: np.ndarray, T: int) -> dict:
+    """{span: (n, T) bool} for "all" and every phase, from :func:`phase_frames`'s bounds."""
+    k = np.arange(T)[None, :]
+    f, c, s = (bounds[:, i:i + 1] for i in range(3))
+    return {"all": np.ones((len(bounds), T), dtype=bool), "pre_fault": k < f, "fault_on": (k >= f) & (k < c),
+            "first_second": (k >= c) & (k < s), "settled": k >= s}
+
+
+def scenario_sums(X, X_hat, mask=None) -> dict:
+    """Per scenario and variable, the sums the pooled metric is made of: ``e2`` = sum (x - x_hat)^2,
+    ``x2`` = sum x^2, ``dx2`` = sum (x - x_pre)^2 over the usable samples (finite estimate, and in
+    ``mask`` (n, T) if given), each (n, n_vars); ``n`` (n,) the usable samples. Summed over
+    scenarios they give :func:`summary`'s numbers (:func:`pooled`)."""
+    X = np.asarray(X, dtype=np.float64)
+    X_hat = np.asarray(X_hat, dtype=np.float64)
+    ok = np.isfinite(X_hat).all(axis=2)
+    if mask is not None:
+        ok = ok & mask
+    err = np.where(ok[..., None], X - X_hat, 0.0)
+    x = np.where(ok[..., None], X, 0.0)
+    dx = np.where(ok[..., None], X - X[:, :1, :], 0.0)
+    return {"e2": np.sum(err**2, axis=1), "x2": np.sum(x**2, axis=1), "dx2": np.sum(dx**2, axis=1),
+            "n": ok.sum(axis=1)}
+
+
+def _scores(e2, x2, dx2, kinds, prefix="") -> dict:
+    """Mean l2rel, l2rel of Delta-x and per class of per-variable sums (..., n_vars)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l2 = 100 * np.sqrt(e2) / np.sqrt(x2)
+        l2dx = 100 * np.sqrt(e2) / np.sqrt(dx2)
+    l2dx = np.where(np.isinf(l2dx), np.nan, l2dx)
+    kinds = np.asarray(kinds)
+    with np.errstate(invalid="ignore"), _quiet_nanmean():
+        out = {f"{prefix}l2rel": l2.mean(axis=-1), f"{prefix}l2rel_dx": np.nanmean(l2dx, axis=-1)}
+        for k in CLASSES:
+            sel = kinds == k
+            if sel.any():
+                out[f"{prefix}l2rel_{k}"] = l2[..., sel].mean(axis=-1)
+                out[f"{prefix}l2rel_dx_{k}"] = np.nanmean(l2dx[..., sel], axis=-1)
+    return out
+
+
+class _quiet_nanmean:
+    """nanmean of an all-NaN slice (the Delta-x of the pre-fault phase) is NaN, said once in docs, not warned."""
+
+    def __enter__(self):
+        import warnings
+
+        self._w = warnings.catch_warnings()
+        self._w.__enter__()
+        warnings.simplefilter("ignore", RuntimeWarning)
+
+    def __exit__(self, *exc):
+        return self._w.__exit__(*exc)
+
+
+def pooled(sums: dict, kinds, index=None) -> dict:
+    """The pooled scores (as :func:`summary`: per variable over all samples of the scenarios, then
+    the mean over variables and per class) of :func:`scenario_sums` of the scenarios ``index``
+    (default all; an (m, n_sel) index array gives m resampled pools at once)."""
+    take = (lambda a: a) if index is None else (lambda a: a[np.asarray(index)])
+    e2, x2, dx2 = (take(sums[k]).sum(axis=-2) for k in ("e2", "x2", "dx2"))
+    return {k: (float(v) if np.ndim(v) == 0 else v) for k, v in _scores(e2, x2, dx2, kinds).items()}
+
+
+def scenario_table(X, X_hat, kinds, bounds, scenario_ids) -> pd.DataFrame:
+    """The long per-scenario table: one row per (scenario, span), its ``l2rel``, ``l2rel_dx`` and
+    their per-class values over that span's frames (NaN where a span has no frame or, for Delta-x,
+    no disturbance: the pre-fault phase)."""
+    masks = phase_masks(bounds, np.asarray(X).shape[1])
+    parts = []
+    for span, mask in masks.items():
+        s = scenario_sums(X, X_hat, mask)
+        sc = _scores(s["e2"], s["x2"], s["dx2"], kinds)
+        if span == "pre_fault":  # no disturbance yet: Delta-x is undefined there
+            sc = {k: (np.full(len(v), np.nan) if k.startswith("l2rel_dx") else v) for k, v in sc.items()}
+        empty = s["n"] == 0
+        parts.append(pd.DataFrame({"scenario": np.asarray(scenario_ids, dtype=int), "phase": span, "frames": s["n"],
+                                   **{k: np.where(empty, np.nan, v) for k, v in sc.items()}}))
+    return pd.concat(parts, ignore_index=True)

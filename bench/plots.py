@@ -75,8 +75,9 @@ def _world_of(rows: pd.DataFrame) -> str:
 
 
 def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
-    """Mean l2,rel against the number of PMUs, one line per estimator, one panel per world; a log
-    error axis where the values span more than two decades."""
+    """Mean l2,rel against the number of PMUs, one line per estimator, one panel per world, with the
+    cells' 95 % bootstrap intervals as bands where the results have them (``l2rel_low``,
+    ``l2rel_high``); a log error axis where the values span more than two decades."""
     df = normalise(df)
     ok = df[(df["status"] == "ok") & (df["dropout"] == 0)]
     if ok.empty or ok["n_pmus"].nunique() < 2:
@@ -101,7 +102,11 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
             kind = row_kind(rows.iloc[0])
             style = {"floor": dict(ls="--", color="0.5", marker=None, lw=1), "baseline": dict(ls=":", marker="s"),
                      "gap": dict(ls="-.", color="0.2", marker=None, lw=1)}.get(kind, dict(marker="o"))
-            ax.plot(sub.index, sub.values, label=est, **style)
+            line, = ax.plot(sub.index, sub.values, label=est, **style)
+            if {"l2rel_low", "l2rel_high"} <= set(rows.columns) and rows["l2rel_low"].notna().any():
+                band = rows.groupby("n_pmus")[["l2rel_low", "l2rel_high"]].mean()  # the 95 % bootstrap interval
+                ax.fill_between(band.index, band["l2rel_low"], band["l2rel_high"], color=line.get_color(),
+                                alpha=0.15, lw=0)
         ax.set_xscale("log")
         if log:
             ax.set_yscale("log")
@@ -115,6 +120,35 @@ def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             legend.setdefault(lab, h)
     fig.legend(list(legend.values()), list(legend), fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    return _save(fig, path, dpi=100)
+
+
+def distribution(df: pd.DataFrame, scores: pd.DataFrame | None, path: Path) -> Path | None:
+    """Per-scenario ℓ2,rel of every estimator in the headline world (a real grid's where the results
+    have one), one box per estimator and layout: what a mean hides (a few scenarios far off)."""
+    if scores is None or scores.empty:
+        return None
+    rows = headline_world(df)
+    rows = rows[(rows["status"] == "ok") & (rows["noise"] == rows["noise"].min()) & (rows["dropout"] == 0)]
+    if "estimator_name" in rows.columns:
+        rows = rows[rows["estimator_name"] != FLOOR]
+    per = scores[(scores["phase"] == "all") & scores["key"].isin(set(rows["key"]))]
+    if per.empty:
+        return None
+    layouts = _layout_order(rows["layout"])
+    ests = list(dict.fromkeys(rows["estimator"]))
+    fig, axes = plt.subplots(1, len(layouts), figsize=(1.0 + 0.55 * len(ests) * len(layouts), 4.0), squeeze=False,
+                             sharey=True)
+    for ax, lay in zip(axes[0], layouts):
+        data = [per[(per["layout"] == lay) & (per["estimator"] == e)]["l2rel"].dropna().to_numpy() for e in ests]
+        ax.boxplot([d if len(d) else [np.nan] for d in data], showfliers=True, widths=0.6)
+        ax.set_xticks(range(1, len(ests) + 1), ests, rotation=60, ha="right", fontsize=7)
+        ax.set_title(lay, fontsize=9)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, axis="y", which="both")
+    axes[0][0].set_ylabel("ℓ2,rel per test scenario [%]")
+    fig.suptitle(f"Per-scenario error ({_world_of(rows)})", fontsize=9)
     fig.tight_layout()
     return _save(fig, path, dpi=100)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from dsebench.grid_models.storage import atomic_write
@@ -11,7 +12,8 @@ from dsebench.grid_models.errors import DsebenchError
 
 from . import plots
 from .compare import read_results
-from .leaderboard import render
+from .evidence import gather
+from .leaderboard import render, render_detail
 
 #: where boards go by default: leaderboards/ of the working folder, as results/ is (from the
 #: project root, its committed boards; elsewhere, a user's own folder, never the installed package)
@@ -42,16 +44,27 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
                                command)
     out = Path(out_dir) if out_dir else LEADERBOARDS
     out.mkdir(parents=True, exist_ok=True)
+    evidence = gather(df, results_dir)  # intervals and paired tests (None for results without per-scenario scores)
+    if evidence is not None:
+        df = df.copy()
+        ci = df["key"].map(lambda k: evidence.interval(k) if isinstance(k, str) else None)
+        df["l2rel_low"] = [c[0] if c else np.nan for c in ci]
+        df["l2rel_high"] = [c[1] if c else np.nan for c in ci]
+    scores_path = results_dir / "scores.parquet"
+    scores = pd.read_parquet(scores_path) if scores_path.exists() else None
     made = []
     variables = _variable_names(df)
-    for name, fn in (("heatmap", lambda p: plots.heatmap(df, p)),
-                     ("error-vs-pmus", lambda p: plots.error_vs_pmus(df, p)),
+    for name, fn in (("error-vs-pmus", lambda p: plots.error_vs_pmus(df, p)),
+                     ("distribution", lambda p: plots.distribution(df, scores, p)),
+                     ("heatmap", lambda p: plots.heatmap(df, p)),
                      ("reconstruction", lambda p: plots.reconstruction(df, results_dir, variables, p))):
         path = out / f"{suite_name}-{name}.png"
         if fn(path) is not None:
             made.append(path.name)
-    md = out / f"{suite_name}.md"
-    text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by)
+    md, detail = out / f"{suite_name}.md", out / f"{suite_name}-detail.md"
+    text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by, evidence=evidence, detail=detail.name)
+    atomic_write(detail, lambda p: Path(p).write_text(render_detail(df, suite_name, command, made, rebuilt_by,
+                                                                    board=md.name)))
     atomic_write(md, lambda p: Path(p).write_text(text))
     return md
 

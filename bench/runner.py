@@ -267,6 +267,9 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     samples = out_dir / "samples"
     samples.mkdir(parents=True, exist_ok=True)
     key = cell.key(ds.manifest["content_hash"], code_version(), evaluation)
+    table, sums, by_phase = scenario_scores(test.X[:, :, mapped], X_hat[:, :, mapped], [kinds[j] for j in mapped],
+                                            [scen[i] for i in test_idx], test_idx, problem.dt)
+    write_scenario_scores(out_dir, key, cell.identity(), table, sums, rec["per_scenario"], run.failures)
     atomic_write(samples / f"{key}.npz", lambda p: save_npz(p, x_hat=X_hat[0].astype(np.float32),
                                                           x_true=test.X[0].astype(np.float32),
                                                           z=test.Z[0].astype(np.float32)))
@@ -284,7 +287,62 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
             "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
-            "test_scenario_ids": json.dumps([int(i) for i in test_idx]), "status_detail": ""}
+            "test_scenario_ids": json.dumps([int(i) for i in test_idx]), **by_phase, "status_detail": ""}
+
+
+SCORES = "scores"  # OUT/scores/KEY.parquet (the long per-scenario table) and KEY.npz (its pooled sums)
+
+
+def scenario_scores(X, X_hat, kinds, scenarios, ids, dt) -> tuple:
+    """(long per-scenario table, per-scenario sums over all frames, the pooled scores of each phase)
+    of one estimate: the table has one row per (scenario, span: all frames and each phase of
+    :data:`~dsebench.bench.metrics.PHASES`); the phases come from each scenario's own fault and
+    clearing times. The pooled phase scores go into the cell's row (``phase_l2rel_fault_on``, ...)."""
+    from dsebench.bench.metrics import PHASES, phase_frames, phase_masks, pooled, scenario_sums, scenario_table
+
+    T = np.asarray(X).shape[1]
+    bounds = phase_frames([sc.t_fault if sc.fault is not None else None for sc in scenarios],
+                          [sc.t_clear for sc in scenarios], dt, T)
+    table = scenario_table(X, X_hat, kinds, bounds, ids)
+    masks = phase_masks(bounds, T)
+    by_phase = {}
+    for ph in PHASES:
+        sc = pooled(scenario_sums(X, X_hat, masks[ph]), kinds)
+        by_phase[f"phase_l2rel_{ph}"] = sc["l2rel"]
+        by_phase[f"phase_l2rel_dx_{ph}"] = sc["l2rel_dx"] if ph != "pre_fault" else float("nan")
+    sums = scenario_sums(X, X_hat)
+    sums = {"ids": np.asarray(ids, dtype=int), "kinds": np.asarray(kinds), **{k: sums[k] for k in ("e2", "x2", "dx2", "n")}}
+    return table, sums, by_phase
+
+
+def write_scenario_scores(out_dir: Path, key: str, identity: dict, table, sums, per_scenario=None,
+                          failures=None) -> None:
+    """Keep a cell's per-scenario scores beside its row: ``OUT/scores/KEY.parquet`` (the long table,
+    labelled with the cell's identity and key, the failure rules' verdicts on its "all" rows) and
+    ``OUT/scores/KEY.npz`` (the sums the pooled scores and their intervals are recomputed from)."""
+    table = table.copy()
+    for k, v in identity.items():
+        table[k] = v
+    table["key"] = key
+    all_rows = table["phase"] == "all"
+    if per_scenario is not None:
+        for name in ("lost_track", "time_to_recover_s", "ratio"):
+            table.loc[all_rows, name] = np.asarray(per_scenario[name], dtype=float)
+    if failures is not None:
+        table.loc[all_rows, "diverged"] = [float(any(f.get("kind") == "diverged" for f in fs)) for fs in failures]
+    d = Path(out_dir) / SCORES
+    d.mkdir(parents=True, exist_ok=True)
+    atomic_write(d / f"{key}.npz", lambda p: save_npz(p, **sums))
+    atomic_write(d / f"{key}.parquet", lambda p: table.to_parquet(p, index=False))
+
+
+def read_scenario_sums(out_dir, key: str) -> dict | None:
+    """The per-scenario sums a cell kept (``ids``, ``kinds``, ``e2``, ``x2``, ``dx2``, ``n``), or None."""
+    path = Path(out_dir) / SCORES / f"{key}.npz"
+    if not path.exists():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
 
 
 def _mapped(world, variables) -> list[int]:
@@ -434,16 +492,23 @@ SIM_GAP_NAME = "sim_gap"
 SIM_GAP_LABEL = "dsebench's own trajectory (sim-to-sim gap)"
 
 
+def sim_gap_arrays(ds, world, ids):
+    """(the world's truth, dsebench's own trajectories, the variables the world has) of the dataset
+    scenarios ``ids``: the two sides of the sim-to-sim gap, over those variables."""
+    mapped = _mapped(world, list(ds.variable_names))
+    pos = {int(i): j for j, i in enumerate(world.index)}
+    truth = np.asarray(world.X[[pos[int(i)] for i in ids]], dtype=np.float64)[:, :, mapped]
+    own = np.asarray(ds.X[np.asarray(ids)], dtype=np.float64)[:, :, mapped]
+    return truth, own, mapped
+
+
 def sim_gap(ds, world, ids) -> dict:
     """The sim-to-sim gap: dsebench's own trajectories of the dataset scenarios ``ids`` scored as an
     estimate of ``world``'s (another simulator's), over the variables the world has."""
     from .metrics import summary
 
     names, kinds = list(ds.variable_names), list(ds.variables["kind"])
-    mapped = _mapped(world, names)
-    pos = {int(i): j for j, i in enumerate(world.index)}
-    truth = np.asarray(world.X[[pos[int(i)] for i in ids]], dtype=np.float64)[:, :, mapped]
-    own = np.asarray(ds.X[np.asarray(ids)], dtype=np.float64)[:, :, mapped]
+    truth, own, mapped = sim_gap_arrays(ds, world, ids)
     return summary(truth, own, [names[j] for j in mapped], [kinds[j] for j in mapped])
 
 
@@ -456,7 +521,7 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = No
     each test scenario scored as if it were an estimate of that world's truth (``gap-<key>.json``).
     It is what an estimator would score that reproduced dsebench's simulation exactly: a reference
     for reading that world, not a floor."""
-    from .metrics import svd_floor
+    from .metrics import summary, svd_projection
 
     energies = suite_energies(suite)
     points = {(c.layout, c.noise, c.noise_model, c.dropout, c.simulator, c.mismatch, c.events, c.seed)
@@ -475,7 +540,11 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = No
     written = set()
     env_cols = {f"env_{k}": v for k, v in (env if env is not None else environment()).items()}
 
-    def emit(prefix, label, name, params, point, score, n_scored, detail):
+    scen = ds.scenario_list()
+    dt = 1.0 / ds.rate
+
+    def emit(prefix, label, name, params, point, scored, n_scored, detail):
+        score, per_scenario = scored
         layout, noise, noise_model, dropout, simulator, mismatch, events, seed = point
         row = {"suite": suite.name, "estimator": label, "estimator_name": name, "params": json.dumps(params),
                "layout": layout, "noise": noise, "noise_model": noise_model, "dropout": dropout,
@@ -490,8 +559,19 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = No
                                                   seed, row["dataset_hash"], version, cap, *world]).encode()
                                       ).hexdigest()[:20]
         row["key"] = key
+        table, sums, by_phase = per_scenario
+        row.update(by_phase)
+        identity = {k: row[k] for k in ("suite", "estimator", "estimator_name", "params", "layout", "noise",
+                                        "noise_model", "dropout", "simulator", "mismatch", "events", "seed")}
+        write_scenario_scores(cells_dir.parent, key, identity, table, sums)
         atomic_write(cells_dir / f"{key}.json", lambda p, row=row: Path(p).write_text(json.dumps(_plain(row))))
         written.add(key)
+
+    def scored(truth, estimate, ids, variables):
+        """(pooled summary, per-scenario scores) of an estimate of the world's truth over ``variables``."""
+        ks = [kinds[j] for j in variables]
+        return (summary(truth, estimate, [names[j] for j in variables], ks),
+                scenario_scores(truth, estimate, ks, [scen[i] for i in ids], ids, dt))
 
     for point in sorted(points, key=repr):
         simulator, mismatch, seed = point[4], point[5], point[7]
@@ -499,16 +579,18 @@ def write_floors(suite: Suite, cells, ds, cells_dir: Path, env: dict | None = No
         X_test = X_test[ok]
         mapped = _mapped(_world(ds, simulator, mismatch, seed), names)
         cols = (lambda X: X) if len(mapped) == len(names) else (lambda X: X[:, :, mapped])  # no copy when whole
+        ids = np.asarray(test_idx)[ok]
         for eta in energies:
             if (simulator, mismatch, seed, eta) not in scores:
-                scores[(simulator, mismatch, seed, eta)] = svd_floor(
-                    cols(X_train), cols(X_test), eta, [names[j] for j in mapped], [kinds[j] for j in mapped])
+                X_proj, rank = svd_projection(cols(X_train), cols(X_test), eta)
+                pool, per = scored(cols(X_test), X_proj, ids, mapped)
+                scores[(simulator, mismatch, seed, eta)] = ({**pool, "svd_rank": rank}, per)
             emit("floor-", f"SVD floor (η = {eta:g})", FLOOR_NAME, {"energy": eta}, point,
                  scores[(simulator, mismatch, seed, eta)], len(X_test), "floor")
         if simulator != "dsebench":
             if (simulator, seed) not in scores:
-                scores[(simulator, seed)] = sim_gap(ds, _world(ds, simulator, mismatch, seed),
-                                                    np.asarray(test_idx)[ok])
+                truth, own, gap_vars = sim_gap_arrays(ds, _world(ds, simulator, mismatch, seed), ids)
+                scores[(simulator, seed)] = scored(truth, own, ids, gap_vars)
             emit("gap-", SIM_GAP_LABEL, SIM_GAP_NAME, {}, point, scores[(simulator, seed)], len(X_test),
                  "reference: the sim-to-sim gap")
     return written
@@ -593,4 +675,19 @@ def collect(out_dir, suite: Suite | None = None, keys=None) -> pd.DataFrame:
         .drop(columns="_order").reset_index(drop=True)
     atomic_write(out / "results.csv", lambda p: df.to_csv(p, index=False))
     atomic_write(out / "results.parquet", lambda p: df.to_parquet(p, index=False))
+    collect_scores(out, set(df["key"].dropna()))
     return df
+
+
+def collect_scores(out_dir, keys) -> pd.DataFrame | None:
+    """The long per-scenario table of the cells ``keys``: ``OUT/scores.parquet`` and ``scores.csv``
+    (None, and nothing written, where no cell kept one: results of earlier versions)."""
+    out = Path(out_dir)
+    parts = [pd.read_parquet(p) for p in sorted((out / SCORES).glob("*.parquet")) if p.stem in keys] \
+        if (out / SCORES).exists() else []
+    if not parts:
+        return None
+    table = pd.concat(parts, ignore_index=True)
+    atomic_write(out / "scores.csv", lambda p: table.to_csv(p, index=False))
+    atomic_write(out / "scores.parquet", lambda p: table.to_parquet(p, index=False))
+    return table

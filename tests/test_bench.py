@@ -180,12 +180,19 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert set(ok.loc[ok["estimator"] == "EKF", "train_precision"]) == {"fp64"}
     assert df.loc[df["mismatch"] > 0, "world_hash"].str.len().min() > 0
     md = (lb / "tiny.md").read_text()
-    for heading in ("## Mean ℓ2,rel [%]", "## Mean ℓ2,rel of Δx [%]", "per variable class",
-                    "Failures: divergences, lost tracks", "Observability of each layout", "Per-step latency",
-                    "grid ≠ design model (mismatch 0.05)", "the paper's world", "Reproduce: `dsebench run",
-                    "SVD floor (η = 0.99): floor, not an estimator", "EKF (model and events known)",
-                    "Best deployable estimator per layout", "Training precision: "):
-        assert heading in md
+    detail = (lb / "tiny-detail.md").read_text()
+    for heading in ("## Verdict", "## Mean ℓ2,rel [%]", "grid ≠ design model (mismatch 0.05)", "the paper's world",
+                    "Reproduce: `dsebench run", "SVD floor (η = 0.99): floor, not an estimator",
+                    "EKF (model and events known)", "Best deployable estimator per layout", "Training precision: ",
+                    "(n too small)", "Not tested (fewer than 5 paired scenarios)", "[tiny-detail.md](tiny-detail.md)"):
+        assert heading in md, heading
+    for heading in ("## Mean ℓ2,rel of Δx [%]", "per variable class", "Failures: divergences, lost tracks",
+                    "Observability of each layout", "Per-step latency", "Reproduce: `dsebench run", "[tiny.md](tiny.md)"):
+        assert heading in detail, heading
+    assert len(md.split("## Verdict")[1].split("\n## ")[0].splitlines()) <= 40  # the verdict on one screen
+    scores = pd.read_parquet(out / "scores.parquet")
+    assert set(scores["phase"]) == {"all", "pre_fault", "fault_on", "first_second", "settled"}
+    assert set(scores["key"]) == set(df.loc[df["status"] == "ok", "key"])  # every cell, floors included
     assert (lb / "tiny-heatmap.png").exists() and (lb / "tiny-reconstruction.png").exists()
 
     # report rebuilds from stored results without running anything

@@ -1,0 +1,145 @@
+"""What the boards can claim: each cell's interval, and which differences between estimators are real.
+
+Built from a results directory's per-scenario scores (``OUT/scores/``: the long table and each
+cell's per-scenario sums, written by the runner) by :func:`gather`, and read by the leaderboard:
+
+- every cell's pooled ℓ2,rel gets a 95 % bootstrap interval over its scenarios (and seeds);
+- in every table column (a world, a sweep point, a layout), every deployable estimator is
+  compared, paired by scenario, with ``linear`` and with the column's best row
+  (:func:`dsebench.bench.stats.compare`), and the p-values of a table are Holm-corrected together;
+- the best row is a *winner* only where it beats the runner-up at the corrected 5 % level; else
+  it and every row it does not beat are a *tie*.
+
+Statistics and their sources: docs/metrics.md, "Uncertainty".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import stats
+
+ALPHA = 0.05
+
+
+@dataclass
+class Column:
+    """One table column: its rows' means, the best row, the runner-up and what can be said of them."""
+
+    means: dict  # estimator -> pooled l2rel (mean over seeds)
+    best: str
+    runner_up: str | None
+    tied: list  # the best and every row it does not beat (the best alone when it wins)
+    p_runner_up: float  # Holm-corrected p of best against runner-up (nan where not computed)
+    versus_best: dict = field(default_factory=dict)  # estimator -> compare() dict, with "p_holm"
+    versus_linear: dict = field(default_factory=dict)
+    n: int = 0  # paired scenarios
+
+    @property
+    def tested(self) -> bool:
+        """The best row was tested against the runner-up (enough paired scenarios)."""
+        return self.runner_up is not None and self.runner_up in self.versus_best
+
+    @property
+    def wins(self) -> bool:
+        """The best row beats the runner-up at the corrected level (False where there is none to beat)."""
+        return self.tested and len(self.tied) == 1
+
+
+@dataclass
+class Evidence:
+    """Intervals per cell key and verdicts per (table title, layout)."""
+
+    intervals: dict  # cell key -> (low, high) or None (n too small)
+    columns: dict  # (title, layout) -> Column
+    n_resamples: int
+    n_scenarios: dict  # title -> paired scenarios of its columns (the smallest)
+
+    def interval(self, key):
+        return self.intervals.get(key)
+
+
+def _errors(scores: pd.DataFrame, keys) -> pd.Series:
+    """Per-scenario l2rel over all frames, averaged over the cells ``keys`` (seeds), by scenario id."""
+    rows = scores[(scores["phase"] == "all") & scores["key"].isin(list(keys))]
+    return rows.groupby("scenario")["l2rel"].mean()
+
+
+def read_sums(results_dir, key):
+    from .runner import read_scenario_sums
+
+    return read_scenario_sums(results_dir, key)
+
+
+def gather(df: pd.DataFrame, results_dir, *, n_resamples: int = 2000, seed: int = 0, titles=None) -> Evidence | None:
+    """Intervals and verdicts of the results ``df`` from ``results_dir``'s per-scenario scores (None
+    where the results kept none: they predate them). ``titles(point) -> str`` names a table as the
+    leaderboard does."""
+    from .leaderboard import AXES, _kinds, _points, normalise, point_title
+
+    n_resamples = stats.check_resamples(n_resamples)
+    path = Path(results_dir) / "scores.parquet"
+    if not path.exists():
+        return None
+    scores = pd.read_parquet(path)
+    df = normalise(df)
+    ok = df[(df["status"] == "ok") & df["key"].isin(set(scores["key"]))]
+    intervals: dict = {}
+    columns: dict = {}
+    n_by_title: dict = {}
+    for point, part in _points(ok):
+        title = point_title(dict(zip(AXES, point))) if titles is None else titles(point)
+        kinds = _kinds(part)
+        usable = [e for e, k in kinds.items() if k in ("estimator", "baseline")]
+        raw_p, slots = [], []
+        pending = {}
+        for lay, at in part.groupby("layout"):
+            for est, cells in at.groupby("estimator"):
+                keys = list(cells["key"])
+                sums = [s for s in (read_sums(results_dir, k) for k in keys) if s is not None]
+                ci = None
+                if sums and len(sums[0]["e2"]) >= stats.MIN_SCENARIOS:
+                    ci = stats.pooled_interval(sums if len(sums) > 1 else sums[0], list(sums[0]["kinds"]),
+                                               n_resamples=n_resamples, seed=seed)
+                for k in keys:
+                    intervals[k] = ci
+            errs = {e: _errors(scores, at[at["estimator"] == e]["key"]) for e in usable if (at["estimator"] == e).any()}
+            means = {e: float(at[at["estimator"] == e]["l2rel"].mean()) for e in errs}
+            means = {e: v for e, v in means.items() if np.isfinite(v)}
+            if not means:
+                continue
+            order = sorted(means, key=means.get)
+            best = order[0]
+            linear = next((e for e in means if str(at[at["estimator"] == e]["estimator_name"].iloc[0]) == "linear"),
+                          None)
+            col = Column(means, best, order[1] if len(order) > 1 else None, [best], float("nan"))
+            for e in order[1:]:
+                for ref, into in ((best, col.versus_best), (linear if linear != best else None, col.versus_linear)):
+                    if ref is None or ref == e:
+                        continue
+                    a, b = errs[e].align(errs[ref], join="inner")
+                    if len(a) < stats.MIN_SCENARIOS:
+                        continue
+                    into[e] = stats.compare(a.to_numpy(), b.to_numpy(), n_resamples=n_resamples, seed=seed)
+                    col.n = max(col.n, into[e]["n"])
+                    raw_p.append(into[e]["p"])
+                    slots.append(into[e])
+            pending[(title, lay)] = col
+        for slot, p in zip(slots, stats.holm(raw_p)):  # one family per table
+            slot["p_holm"] = float(p)
+        for (t, lay), col in pending.items():
+            vb = col.versus_best
+            if col.runner_up is not None and col.runner_up in vb:
+                col.p_runner_up = vb[col.runner_up]["p_holm"]
+                col.tied = [col.best] + [e for e, c in vb.items() if not c["p_holm"] < ALPHA]
+                col.tied = sorted(set(col.tied), key=col.means.get)
+            elif col.runner_up is not None:  # too few scenarios to tell: every row is tied with the best
+                col.tied = sorted(col.means, key=col.means.get)
+            columns[(t, lay)] = col
+        ns = [c.n for (t, _), c in pending.items() if c.n]
+        n_by_title[title] = min(ns) if ns else 0
+    return Evidence(intervals, columns, n_resamples, n_by_title)
