@@ -283,7 +283,7 @@ def cmd_dataset_info(args) -> int:
 
 # ---- observability ----------------------------------------------------------------------------
 def cmd_observability(args) -> int:
-    from dsebench.estimators.observability import analyse
+    from dsebench.estimators.observability import analyse, describe
     from dsebench.grid_models.dynamics import GridModel
     from dsebench.grid_models.io import load_case
     from dsebench.grid_models.layouts import resolve_layout
@@ -299,8 +299,8 @@ def cmd_observability(args) -> int:
         print(f"filter state n = {res['n']}, measurements m = {res['m']}, horizon {res['horizon_frames']} frames")
         print(f"rank of the observability matrix: {res['rank']} of {res['n']}; condition number "
               f"{res['condition_number']:.3g}")
-        print(f"verdict: {res['verdict']} (rank < n: unobservable; condition > "
-              f"{res['thresholds']['weak_cond']:.0e}: weakly observable)")
+        print(f"verdict: {describe(res)} (unobservable: an unobservable direction moves the machine states; "
+              f"condition > {res['thresholds']['weak_cond']:.0e}: weakly observable)")
     return 0
 
 

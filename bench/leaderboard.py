@@ -404,7 +404,7 @@ def _short_point(r) -> str:
 
 def failure_table(df: pd.DataFrame) -> str:
     """Per cell, what a user would count as a failure: a divergence (the filter stopped), a lost
-    track (after clearing, worse than holding the pre-fault state), and the time to recover."""
+    track (after clearing, at least half the error of holding the pre-fault state), and the time to recover."""
     df = _no_floors(normalise(df))
     rows = []
     for _, r in df.iterrows():
@@ -446,11 +446,12 @@ def observability_table(df: pd.DataFrame) -> str | None:
     rows = []
     for (est, lay), part in ok.groupby(["estimator", "layout"], sort=False):
         r = part.iloc[0]
+        detail = r.get("obs_detail")
         rows.append([lay, est, f"{int(r['obs_rank'])}/{int(r['obs_n'])}", f"{float(r['obs_cond']):.3g}",
-                     r["obs_verdict"]])
+                     detail if isinstance(detail, str) and detail else r["obs_verdict"]])
     rows.sort(key=lambda x: (order.index(x[0]), x[1]))
-    return tabulate(rows, headers=["layout", "filter", "rank / n", "condition number", "verdict"],
-                    tablefmt="github")
+    return tabulate(rows, headers=["layout", "filter", "rank / n", "condition number (observable part)",
+                                   "verdict: what is unobservable"], tablefmt="github")
 
 
 def _no_floors(df: pd.DataFrame) -> pd.DataFrame:

@@ -20,9 +20,11 @@ measurement enters it.
 
 ``recovery`` counts the failures a user would count, per scenario, over the frames after the
 fault is cleared: a *lost track* (median over the disturbed variables of
-||x_j - x_hat_j||_2 / ||x_j - x_j,pre||_2 above 1, i.e. worse than holding the pre-fault state)
-and the *time to recover* (from clearing until the median normalised error stays within a band
-to the end of the record). docs/metrics.md, "Failures a user would count", has the exact rules.
+||x_j - x_hat_j||_2 / ||x_j - x_j,pre||_2, the noise floor added to the disturbance, at least
+LOST_RATIO = 0.5: holding the pre-fault state scores 1) and the *time to recover* (from clearing
+until the median normalised error stays within a band to the end of the record); a disturbance
+within the PMU noise floor is scored as tracking. docs/metrics.md, "Failures a user would count",
+has the exact rules.
 """
 
 from __future__ import annotations
@@ -103,19 +105,47 @@ def _quantile_inf(v, q: float) -> float:
     return float(v[lo] + (h - lo) * (v[hi] - v[lo]))
 
 
-def recovery(X, X_hat, clear_frame, dt, *, band=0.2) -> dict:
+#: the accuracy a good PMU reaches in a transient, per class, in each variable's unit (V, fluxes p.u.;
+#: theta, delta degrees; f, omega p.u.): the noise floor below which a disturbance is not one
+ACCURACY = {"V": 1e-3, "theta": 0.05, "f": 1e-4, "omega": 1e-4, "delta": 0.05, "psifd": 1e-3, "psi1d": 1e-3,
+            "psi1q": 1e-3, "psi2q": 1e-3}
+#: a scenario has lost track when the median disturbed variable's post-clearing error is at least this share
+#: of what holding the pre-fault state makes (holding it scores 1; a tracking estimate scores well below)
+LOST_RATIO = 0.5
+#: the measured class whose PMU error a state's floor follows (a speed as a frequency, a rotor angle as a bus angle)
+_MEASURED_AS = {"V": "V", "theta": "theta", "f": "f", "omega": "f", "delta": "theta", "psifd": "V", "psi1d": "V",
+                "psi1q": "V", "psi2q": "V"}
+
+
+def noise_floor(kinds, noise_model: str | None = None, f_nominal_hz: float = 60.0) -> np.ndarray:
+    """Per variable, the noise floor of the failure rules: the larger of :data:`ACCURACY` and the
+    standard deviation of the PMUs' named error model (``"c37.118"``) for the class it is measured as."""
+    floor = np.array([ACCURACY.get(k, 0.0) for k in kinds], dtype=float)
+    if noise_model:
+        from dsebench.grid_models.pmu import c37_118_sigma
+
+        sig = dict(zip(("V", "theta", "f"), c37_118_sigma(["V_1", "theta_1", "f_1"], f_nominal_hz)))
+        floor = np.maximum(floor, [sig[_MEASURED_AS[k]] if k in _MEASURED_AS else 0.0 for k in kinds])
+    return floor
+
+
+def recovery(X, X_hat, clear_frame, dt, *, band=0.2, floor=None) -> dict:
     """Lost track and time to recover, per scenario, over the post-clearing frames (docs/metrics.md).
 
     X, X_hat: (n, T, n_vars) truth and estimate (X_hat may hold NaN); clear_frame: (n,) int, the first
     frame after the fault is cleared (frames t >= clear_frame are post-clearing); dt: frame period [s];
-    band: the recovery band on the median normalised error.
+    band: the recovery band on the median normalised error; floor: (n_vars,) the noise floor of each
+    variable in its unit (:func:`noise_floor`; default 0): a variable whose post-clearing disturbance
+    (RMS of x - x_pre) is within it is not disturbed, and it is added in quadrature to every
+    disturbance the errors are measured against, so that errors within the noise never flag.
 
     Returns the summaries ``lost_track`` (count), ``lost_track_share`` (over all n),
     ``recovered_share`` (finite time to recover, over the scored scenarios), ``recover_median_s``
     and ``recover_p90_s`` (over the scored scenarios, inf counted as inf; nan if none), ``n_scored``,
     and ``per_scenario``: a dict of (n,) arrays ``lost_track`` (bool), ``diverged`` (bool),
     ``time_to_recover_s`` (float; inf never recovers, nan diverged/unscored) and ``ratio`` (median r).
-    Scored scenarios: not diverged and with at least one disturbed variable.
+    Scored scenarios: the ones that did not diverge. One without a disturbed variable (its disturbance
+    within the noise floor) is scored as tracking: not lost, recovered at once.
     """
     X = np.asarray(X, dtype=np.float64)
     X_hat = np.asarray(X_hat, dtype=np.float64)
@@ -142,9 +172,13 @@ def recovery(X, X_hat, clear_frame, dt, *, band=0.2) -> dict:
     err = np.where(post[..., None] & np.isfinite(X_hat), X - X_hat, 0.0)
     D = np.sqrt(np.sum(dx**2, axis=1))  # (n, V) post-clearing disturbance
     E = np.sqrt(np.sum(err**2, axis=1))  # (n, V) post-clearing error (same arithmetic as D)
-    disturbed = D > 1e-9 * np.sqrt(n_post)[:, None] * (1 + np.abs(x_pre[:, 0, :]))
+    sig = np.zeros(X.shape[2]) if floor is None else np.broadcast_to(np.asarray(floor, dtype=np.float64), X.shape[2:])
+    root_n = np.sqrt(n_post)[:, None]
+    # disturbed: above the noise floor (and above round-off where the floor is 0)
+    disturbed = (D > root_n * sig[None, :]) & (D > 1e-9 * root_n * (1 + np.abs(x_pre[:, 0, :])))
     k = disturbed.sum(axis=1)  # (n,) disturbed variables per scenario
-    scored = ~diverged & (k > 0)
+    scored = ~diverged
+    quiet = scored & (k == 0)  # a disturbance within the noise: scored as tracking
 
     def masked_median(vals, mask, count):
         """Median over the last axis of vals where mask holds (count of them > 0); nan where count = 0."""
@@ -157,18 +191,20 @@ def recovery(X, X_hat, clear_frame, dt, *, band=0.2) -> dict:
         return np.where(cnt > 0, 0.5 * (a + b), np.nan)
 
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = E / D
+        r = E / np.sqrt(D**2 + n_post[:, None] * sig[None, :] ** 2)
         ratio = masked_median(r, disturbed, k)
-        s = D / np.sqrt(n_post)[:, None]  # RMS over the post-clearing frames of (x_j - x_pre,j)
+        # RMS over the post-clearing frames of (x_j - x_pre,j), the noise floor added in quadrature
+        s = np.sqrt(D**2 / n_post[:, None] + sig[None, :] ** 2)
         e = masked_median(np.abs(err) / s[:, None, :], disturbed[:, None, :], k[:, None])  # (n, T)
-    ratio = np.where(scored, ratio, np.nan)
-    lost = scored & (ratio > 1)
+    ratio = np.where(scored & ~quiet, ratio, np.nan)
+    lost = scored & ~quiet & (ratio >= LOST_RATIO)
 
     out_band = post & ~(e <= band)  # post-clearing frames outside the band
     any_out = out_band.any(axis=1)
     last_out = T - 1 - np.argmax(out_band[:, ::-1], axis=1)  # last out-of-band frame (if any)
     t_r = np.where(any_out, last_out + 1, c)  # first frame from which e stays in the band
     ttr = np.where(t_r < T, (t_r - c) * float(dt), np.inf)
+    ttr = np.where(quiet, 0.0, ttr)
     ttr = np.where(scored, ttr, np.nan)
 
     times = ttr[scored]

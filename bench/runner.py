@@ -226,7 +226,7 @@ def _delay(evaluation) -> int:
 
 
 def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> dict:
-    from dsebench.bench.metrics import recovery, summary
+    from dsebench.bench.metrics import noise_floor, recovery, summary
     from dsebench.estimators.base import Trajectories
     from dsebench.estimators.events import EventInfo
 
@@ -260,7 +260,8 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
                       [kinds[j] for j in mapped])
     clear_frame = np.array([int(np.floor(scen[i].t_clear / problem.dt + 1e-9)) + 1 for i in test_idx])
     rec = recovery(test.X[:, :, mapped], X_hat[:, :, mapped], np.minimum(clear_frame, X_hat.shape[1] - 1),
-                   problem.dt)
+                   problem.dt, floor=noise_floor([kinds[j] for j in mapped], cell.noise_model or None,
+                                                 float(st["case"].frequency_hz)))
     fails = [f for stream in run.failures for f in stream]
     diverged = sum(1 for f in fails if f.get("kind") == "diverged")
     p50, p99 = step_latency(est, test, int(evaluation.get("latency_steps", 100)))

@@ -81,7 +81,7 @@ from .events import as_event_info
 from .grid_process import EPS_T, P0_BASE, Q_BASE, R_FLOOR, GridProcess, _wrap_deg
 from .kalman_core import (BatchUKF, CovarianceError, cho_nis, ekf_predict, ekf_update, make_ekf, make_points,
                           nis, repair_covariance)
-from .observability import analyse, misspecified_model
+from .observability import analyse, describe, misspecified_model
 
 #: a state outside these bounds is a diverged filter, whatever its covariance says
 PLAUSIBLE = {"omega": 0.2, "flux": 5.0}
@@ -213,7 +213,9 @@ class _KalmanBase(Estimator):
         """The layout's linearised observability (rank, state size, condition number, verdict)."""
         o = self.observability_
         return {"obs_rank": int(o["rank"]), "obs_n": int(o["n"]), "obs_cond": float(o["condition_number"]),
-                "obs_verdict": o["verdict"]}
+                "obs_verdict": o["verdict"], "obs_unobservable": int(o["n_unobservable"]),
+                "obs_unobservable_outputs": int(o["n_unobservable_outputs"]),
+                "obs_detail": describe(o)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):

@@ -252,3 +252,24 @@ def test_the_disturbance_test_stays_quiet_without_a_disturbance():
     assert state["n_disturbed"] == 0 and state["n_reanchored"] == 0
     # and told the fault (oracle), the rules do not run at all
     assert not est.init_state(EventInfo.from_scenario(sc, "oracle"))["handling"]
+
+
+def test_observability_names_what_is_unobservable_and_agrees_with_the_trackers(andes_case):
+    """npcc at every bus: the 29 dead TGOV1 x2 (T2 = T3) and the identical parallel units G54_1/G54_2
+    are named and do not make the layout unobservable (the filters track it to 0.7 %); ieee39 with one
+    PMU is unobservable in the machine states, with 39 PMUs observable."""
+    from dsebench.estimators.observability import describe
+    from dsebench.grid_models.dynamics import GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
+
+    andes_case("npcc/npcc.raw")
+    npcc = load_case("npcc")
+    res = analyse(GridModel(npcc), resolve_layout("A1", npcc))
+    assert res["n_dead"] == 29 and res["dead_states"] == ["x2"] and ["G54_1", "G54_2"] in res["twins"]
+    assert res["n_unobservable_outputs"] == 0 and res["verdict"] != "unobservable"
+    assert "29 dead state(s) (x2" in describe(res) and "G54_1/G54_2" in describe(res)
+    ieee = load_case("ieee39")
+    one = analyse(GridModel(ieee), resolve_layout("A8", ieee))
+    assert one["verdict"] == "unobservable" and one["n_unobservable_outputs"] > 0 and one["n_dead"] == 0
+    assert analyse(GridModel(ieee), resolve_layout("A1", ieee))["verdict"] == "observable"

@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from dsebench.bench.metrics import recovery
+from dsebench.bench.metrics import LOST_RATIO, noise_floor, recovery
 
 DT = 0.01
 T, C = 60, 10  # frames, first post-clearing frame
@@ -30,13 +30,13 @@ def test_truth_as_estimate_recovers_at_once():
     assert out["recovered_share"] == 1.0 and out["recover_median_s"] == 0.0 and out["recover_p90_s"] == 0.0
 
 
-def test_holding_pre_fault_state_is_ratio_one_not_lost_never_recovers():
+def test_holding_pre_fault_state_is_ratio_one_lost_and_never_recovers():
     X, c = record()
     hold = np.broadcast_to(X[:, :1, :], X.shape).copy()
     out = recovery(X, hold, c, DT)
     ps = out["per_scenario"]
     assert (ps["ratio"] == 1.0).all()  # exactly
-    assert not ps["lost_track"].any() and out["lost_track"] == 0
+    assert ps["lost_track"].all() and out["lost_track"] == 3  # a frozen estimate has lost the system
     assert np.isposinf(ps["time_to_recover_s"]).all()
     assert out["recovered_share"] == 0.0 and np.isposinf(out["recover_median_s"]) and np.isposinf(out["recover_p90_s"])
 
@@ -101,10 +101,10 @@ def test_nan_scenario_is_diverged_not_lost():
     X_hat = X.copy()
     X_hat[0, 40:] = np.nan  # diverged after clearing
     X_hat[1, :C] = np.nan  # NaN only before clearing: not a divergence
-    X_hat[2, C:C + 4] += 0.2  # out of the band for 4 frames, but r < 1: recovers, not lost
+    X_hat[2, C:C + 4] += 0.2  # out of the band for 4 frames, but r < LOST_RATIO: recovers, not lost
     out = recovery(X, X_hat, c, DT)
     ps = out["per_scenario"]
-    assert 0 < ps["ratio"][2] < 1
+    assert 0 < ps["ratio"][2] < LOST_RATIO
     assert ps["diverged"].tolist() == [True, False, False]
     assert not ps["lost_track"][0] and np.isnan(ps["time_to_recover_s"][0]) and np.isnan(ps["ratio"][0])
     assert ps["time_to_recover_s"][1:] == pytest.approx([0.0, 4 * DT])
@@ -182,3 +182,67 @@ def test_round_off_motion_is_below_the_floor():
     X_hat[..., 1:] = X[:, :1, 1:] + 1e-11  # huge relative to that "disturbance", irrelevant in fact
     out = recovery(X, X_hat, c, DT)["per_scenario"]  # only variable 0 is scored, and it is exact
     assert out["ratio"][0] == 0.0 and out["time_to_recover_s"][0] == 0.0 and not out["lost_track"][0]
+
+
+def test_a_disturbance_within_the_noise_floor_is_scored_not_flagged():
+    X, c = record(n=2, n_vars=3)
+    X[1] = X[1, :1] + 1e-4 * (X[1] - X[1, :1])  # scenario 1 barely moves: within a 1e-3 floor
+    rng = np.random.default_rng(3)
+    X_hat = X + 5e-4 * rng.standard_normal(X.shape)  # errors at half the floor: noise, not a failure
+    out = recovery(X, X_hat, c, DT, floor=np.full(3, 1e-3))
+    ps = out["per_scenario"]
+    assert out["n_scored"] == 2 and not ps["lost_track"].any()
+    assert np.isnan(ps["ratio"][1]) and ps["time_to_recover_s"][1] == 0.0  # scored as tracking
+    assert ps["ratio"][0] < 0.1
+    # without the floor the same errors read as lost on the quiet scenario
+    assert recovery(X, X_hat, c, DT)["per_scenario"]["lost_track"][1]
+
+
+def test_noise_floor_follows_the_pmu_error_model():
+    kinds = ["V", "theta", "f", "omega", "delta", "psifd"]
+    plain, c37 = noise_floor(kinds), noise_floor(kinds, "c37.118", 60.0)
+    assert plain.tolist() == [1e-3, 0.05, 1e-4, 1e-4, 0.05, 1e-3]
+    eps = 0.01 / (3 * np.sqrt(2))
+    assert c37[0] == pytest.approx(eps) and c37[1] == pytest.approx(np.degrees(eps)) and c37[4] == c37[1]
+    assert c37[2] == 1e-4 and c37[5] == c37[0]  # the accuracy floor where it is larger than the model's f error
+
+
+def _fault_records(case_name, duration):
+    """Two line faults on a case and the oracle EKF's estimate of them (A5, C37.118 PMUs)."""
+    from dsebench.estimators.base import Problem
+    from dsebench.estimators.events import EventInfo
+    from dsebench.estimators.kalman import EKF
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import PMUModel, channel_names, measure
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
+
+    case = load_case(case_name)
+    model = GridModel(case)
+    lines = [n for n, b in zip(model.branch_names, case.branches) if b.in_service and not b.transformer]
+    scen = [Scenario(fault=Fault(branch=lines[k], location=0.4), t_fault=0.3, t_clear=0.4) for k in (0, len(lines) // 2)]
+    X = simulate(model, scen, duration=duration).full_state()
+    vt = variable_table(model)
+    names, kinds = [v["name"] for v in vt], [v["kind"] for v in vt]
+    layout = resolve_layout("A5", case)
+    Z, _ = measure(X, names, layout, PMUModel(error_model="c37.118"), seed=1)
+    problem = Problem(tuple(layout), tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
+                      grid=model, noise_model="c37.118")
+    run = EKF().fit(problem).run_streams(Z, [EventInfo.from_scenario(s, "oracle") for s in scen])
+    clear = np.array([int(np.floor(s.t_clear / 0.02 + 1e-9)) + 1 for s in scen])
+    return X, run.X, clear, noise_floor(kinds, "c37.118", float(case.frequency_hz))
+
+
+@pytest.mark.parametrize("case_name", ["ieee39", "npcc"])
+def test_the_rules_flag_a_frozen_estimate_and_not_the_oracle_filter(case_name, request):
+    """On ieee39 and npcc alike: the EKF told the fault, with the exact model, is not flagged; an
+    estimate frozen at the pre-fault state is lost and never recovers."""
+    if case_name == "npcc":
+        request.getfixturevalue("andes_case")("npcc/npcc.raw")  # skips where npcc's files are not installed
+    X, ekf, clear, floor = _fault_records(case_name, 3.0 if case_name == "ieee39" else 2.0)
+    tracked = recovery(X, ekf, clear, 0.02, floor=floor)
+    assert tracked["lost_track"] == 0 and tracked["n_scored"] == 2, tracked["per_scenario"]
+    assert np.nanmax(tracked["per_scenario"]["ratio"]) < LOST_RATIO
+    frozen = recovery(X, np.repeat(X[:, :1], X.shape[1], axis=1), clear, 0.02, floor=floor)
+    assert frozen["lost_track"] == 2 and frozen["recovered_share"] == 0.0
