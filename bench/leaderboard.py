@@ -486,6 +486,9 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     parts = [f"# Leaderboard: {suite_name}", ""]
     if evidence is not None:
         parts += ["## Verdict", ""] + verdict(df, evidence) + [""]
+    else:
+        parts += ["These results predate the per-scenario scores (`OUT/scores/`): no intervals, paired tests or "
+                  "verdict. Rerun the suite for them.", ""]
     figures = [p for p in plots if p.endswith(("error-vs-pmus.png", "distribution.png"))]
     for p in figures:
         parts += [f"![{p}]({p})", ""]
