@@ -186,7 +186,7 @@ def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str
     for point, part in _points(ok):
         title = point_title(dict(zip(AXES, point)))
         layouts = _layout_order(part["layout"])
-        rows = []
+        rows, missing = [], []
         for est, kind in _ordered(part):
             sub = part[part["estimator"] == est]
             cells = []
@@ -195,7 +195,10 @@ def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str
                 text = _fmt(at[metric].tolist())
                 if with_ci and len(at) and text != "–":
                     ci = evidence.interval(at["key"].iloc[0])
-                    text += f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else " (n too small)"
+                    if ci:
+                        text += f" [{_num(ci[0])}, {_num(ci[1])}]"
+                    else:
+                        missing.append(lay)
                     col = evidence.columns.get((title, lay))
                     if col is not None and col.wins and col.best == est and col.runner_up is not None:
                         text = f"**{text}**"
@@ -204,6 +207,9 @@ def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str
         text = tabulate(rows, headers=["estimator"] + layouts, tablefmt="github", disable_numparse=True)
         if with_ci:
             text += "\n\n" + _ties_and_power(evidence, title, layouts)
+            if missing:
+                text += ("\nNo interval where a cell has fewer than 5 test scenarios (n too small): "
+                         + ", ".join(dict.fromkeys(missing)) + ".")
         out.append((title, text))
     return out
 
@@ -256,9 +262,12 @@ def verdict(df: pd.DataFrame, evidence) -> list[str]:
                 continue
             at = part[(part["layout"] == lay) & (part["estimator"] == col.best)]
             ci = evidence.interval(at["key"].iloc[0]) if len(at) else None
-            name = col.best if col.wins or col.runner_up is None else " ≈ ".join(col.tied)
-            value = _num(col.means[col.best]) + (f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else " (n too small)")
-            best_row.append(f"**{name}** {value}" if col.wins else f"{name} {value}")
+            value = _num(col.means[col.best]) + (f" [{_num(ci[0])}, {_num(ci[1])}]" if ci else "")
+            if col.runner_up is not None and not col.tested:
+                best_row.append(f"{col.best} {value} (lowest; n too small to test)")
+            else:
+                name = col.best if col.wins or col.runner_up is None else " ≈ ".join(col.tied)
+                best_row.append(f"**{name}** {value}" if col.wins else f"{name} {value}")
             p = col.p_runner_up
             second_row.append(("–" if col.runner_up is None else
                                f"{col.runner_up} {_num(col.means[col.runner_up])}, p = {_p(p)}" if col.tested else

@@ -184,7 +184,8 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     for heading in ("## Verdict", "## Mean ℓ2,rel [%]", "grid ≠ design model (mismatch 0.05)", "the paper's world",
                     "Reproduce: `dsebench run", "SVD floor (η = 0.99): floor, not an estimator",
                     "EKF (model and events known)", "Best deployable estimator per layout", "Training precision: ",
-                    "(n too small)", "Not tested (fewer than 5 paired scenarios)", "[tiny-detail.md](tiny-detail.md)"):
+                    "(lowest; n too small to test)", "No interval where a cell has fewer than 5 test scenarios",
+                    "Not tested (fewer than 5 paired scenarios)", "[tiny-detail.md](tiny-detail.md)"):
         assert heading in md, heading
     for heading in ("## Mean ℓ2,rel of Δx [%]", "per variable class", "Failures: divergences, lost tracks",
                     "Observability of each layout", "Per-step latency", "Reproduce: `dsebench run", "[tiny.md](tiny.md)"):
