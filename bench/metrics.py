@@ -275,21 +275,38 @@ def scenario_sums(X, X_hat, mask=None) -> dict:
             "n": ok.sum(axis=1)}
 
 
-def _scores(e2, x2, dx2, kinds, prefix="") -> dict:
-    """Mean l2rel, l2rel of Delta-x and per class of per-variable sums (..., n_vars)."""
+def _scores(e2, x2, dx2, kinds, prefix="", keep=None) -> dict:
+    """Mean l2rel, l2rel of Delta-x and per class of per-variable sums (..., n_vars). ``keep`` (same
+    shape, bool): the variables a phase's means are over (the others NaN); None: every variable,
+    as the paper's pooled metric has it."""
     with np.errstate(divide="ignore", invalid="ignore"):
         l2 = 100 * np.sqrt(e2) / np.sqrt(x2)
         l2dx = 100 * np.sqrt(e2) / np.sqrt(dx2)
     l2dx = np.where(np.isinf(l2dx), np.nan, l2dx)
+    mean = np.mean
+    if keep is not None:
+        l2, l2dx, mean = np.where(keep, l2, np.nan), np.where(keep, l2dx, np.nan), np.nanmean
     kinds = np.asarray(kinds)
     with np.errstate(invalid="ignore"), _quiet_nanmean():
-        out = {f"{prefix}l2rel": l2.mean(axis=-1), f"{prefix}l2rel_dx": np.nanmean(l2dx, axis=-1)}
+        out = {f"{prefix}l2rel": mean(l2, axis=-1), f"{prefix}l2rel_dx": np.nanmean(l2dx, axis=-1)}
         for k in CLASSES:
             sel = kinds == k
             if sel.any():
-                out[f"{prefix}l2rel_{k}"] = l2[..., sel].mean(axis=-1)
+                out[f"{prefix}l2rel_{k}"] = mean(l2[..., sel], axis=-1)
                 out[f"{prefix}l2rel_dx_{k}"] = np.nanmean(l2dx[..., sel], axis=-1)
     return out
+
+
+def resolvable(sums: dict, kinds, axis=None) -> np.ndarray:
+    """The variables a phase's scores are over: those whose RMS over the phase's samples exceeds their
+    :data:`ACCURACY` floor. Before the fault the slack bus's angle is exactly 0, and its l2,rel there
+    (an error over a norm of round-off) would swamp the mean over variables. ``axis``: sum the sums
+    over it first (the pool of several scenarios)."""
+    x2, n = np.asarray(sums["x2"]), np.asarray(sums["n"], dtype=float)
+    if axis is not None:
+        x2, n = x2.sum(axis=axis), n.sum(axis=axis)
+    floor = np.array([ACCURACY.get(k, 0.0) for k in kinds])
+    return x2 > n[..., None] * floor**2
 
 
 class _quiet_nanmean:
@@ -306,24 +323,29 @@ class _quiet_nanmean:
         return self._w.__exit__(*exc)
 
 
-def pooled(sums: dict, kinds, index=None) -> dict:
+def pooled(sums: dict, kinds, index=None, phase: bool = False) -> dict:
     """The pooled scores (as :func:`summary`: per variable over all samples of the scenarios, then
     the mean over variables and per class) of :func:`scenario_sums` of the scenarios ``index``
-    (default all; an (m, n_sel) index array gives m resampled pools at once)."""
+    (default all; an (m, n_sel) index array gives m resampled pools at once). ``phase``: the sums
+    are a phase's, and its means are over the :func:`resolvable` variables only."""
     take = (lambda a: a) if index is None else (lambda a: a[np.asarray(index)])
     e2, x2, dx2 = (take(sums[k]).sum(axis=-2) for k in ("e2", "x2", "dx2"))
-    return {k: (float(v) if np.ndim(v) == 0 else v) for k, v in _scores(e2, x2, dx2, kinds).items()}
+    keep = None
+    if phase:
+        keep = resolvable({"x2": x2, "n": take(np.asarray(sums["n"])).sum(axis=-1)}, kinds)
+    return {k: (float(v) if np.ndim(v) == 0 else v) for k, v in _scores(e2, x2, dx2, kinds, keep=keep).items()}
 
 
 def scenario_table(X, X_hat, kinds, bounds, scenario_ids) -> pd.DataFrame:
     """The long per-scenario table: one row per (scenario, span), its ``l2rel``, ``l2rel_dx`` and
     their per-class values over that span's frames (NaN where a span has no frame or, for Delta-x,
-    no disturbance: the pre-fault phase)."""
+    no disturbance: the pre-fault phase). A phase's means are over its :func:`resolvable` variables;
+    "all" is over every variable, as the cell's pooled metric."""
     masks = phase_masks(bounds, np.asarray(X).shape[1])
     parts = []
     for span, mask in masks.items():
         s = scenario_sums(X, X_hat, mask)
-        sc = _scores(s["e2"], s["x2"], s["dx2"], kinds)
+        sc = _scores(s["e2"], s["x2"], s["dx2"], kinds, keep=None if span == "all" else resolvable(s, kinds))
         if span == "pre_fault":  # no disturbance yet: Delta-x is undefined there
             sc = {k: (np.full(len(v), np.nan) if k.startswith("l2rel_dx") else v) for k, v in sc.items()}
         empty = s["n"] == 0

@@ -308,7 +308,7 @@ def scenario_scores(X, X_hat, kinds, scenarios, ids, dt) -> tuple:
     masks = phase_masks(bounds, T)
     by_phase = {}
     for ph in PHASES:
-        sc = pooled(scenario_sums(X, X_hat, masks[ph]), kinds)
+        sc = pooled(scenario_sums(X, X_hat, masks[ph]), kinds, phase=True)
         by_phase[f"phase_l2rel_{ph}"] = sc["l2rel"]
         by_phase[f"phase_l2rel_dx_{ph}"] = sc["l2rel_dx"] if ph != "pre_fault" else float("nan")
     sums = scenario_sums(X, X_hat)

@@ -147,3 +147,18 @@ def test_a_board_with_a_tie_names_the_tie_and_bolds_no_winner():
     (_, table), = metric_table(df, "l2rel", ev)
     assert "**1.345 [1.200, 1.500]**" in table and "≈" not in table
     assert any("**Linear** 1.345" in ln for ln in verdict(df, ev))
+
+
+def test_a_phase_scores_only_the_variables_it_can_resolve():
+    """Before the fault a slack-bus angle is exactly 0: its l2rel there is an error over round-off and
+    would swamp the pre-fault mean; the phase leaves it out, "all" (the paper's pool) keeps it."""
+    X, X_hat = _data(n=3, T=60)
+    X[:, :11, 2] = 1e-13  # theta of the slack: 0 until the fault
+    X_hat = X + 0.01 * np.random.default_rng(5).normal(size=X.shape)
+    b = phase_frames([0.2] * 3, [0.3] * 3, 0.02, 60)
+    pre = scenario_sums(X, X_hat, phase_masks(b, 60)["pre_fault"])
+    assert pooled(pre, KINDS)["l2rel"] > 1e6 and pooled(pre, KINDS, phase=True)["l2rel"] < 10
+    t = scenario_table(X, X_hat, KINDS, b, [0, 1, 2])
+    assert t[t["phase"] == "pre_fault"]["l2rel"].max() < 10
+    assert t[t["phase"] == "all"]["l2rel"].tolist() == pytest.approx(
+        [summary(X[i:i + 1], X_hat[i:i + 1], list("abcdef"), KINDS)["l2rel"] for i in range(3)], rel=1e-12)
