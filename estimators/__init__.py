@@ -10,11 +10,11 @@ if not __name__.startswith("dsebench."):  # this folder imported by its own name
                       f"'dsebench.{__name__}' (after `python -m pip install -e .`)")
 
 from .base import (GRID_MODEL, TRAINING_DATA, Estimator, InvalidParameter, NotFittedError, Problem, Trajectories,
-                   check_rules, in_range)
+                   check_rules, check_streams, in_range)
 from .events import EventInfo
 from .registry import get_estimator_class, make_estimator
 from .testing import check_estimator, parametrize_with_checks
 
 __all__ = ["Estimator", "Problem", "Trajectories", "EventInfo", "InvalidParameter", "NotFittedError", "TRAINING_DATA",
-           "GRID_MODEL", "check_rules", "in_range", "check_estimator", "parametrize_with_checks", "make_estimator",
+           "GRID_MODEL", "check_rules", "check_streams", "in_range", "check_estimator", "parametrize_with_checks", "make_estimator",
            "get_estimator_class"]

@@ -187,7 +187,7 @@ class Estimator(abc.ABC):
         for meth in ("init_state", "step", "estimate", "estimate_many", "run_streams"):
             fn = cls.__dict__.get(meth)
             if fn is not None and not getattr(fn, "_fit_guarded", False):
-                setattr(cls, meth, _guarded(fn))
+                setattr(cls, meth, _guarded(fn, batch=meth in ("estimate_many", "run_streams")))
 
     # ---- hyperparameters --------------------------------------------------------------------
     @classmethod
@@ -291,8 +291,10 @@ class Estimator(abc.ABC):
         return self._loop(Z, events)[0]
 
     def estimate_many(self, Z: np.ndarray, events=None) -> np.ndarray:
-        """Several independent streams: ``Z`` (n, T, 3k) -> (n, T, n_vars); ``events`` one per stream."""
-        events = events if events is not None else [None] * len(Z)
+        """Several independent streams: ``Z`` (n, T, 3k) -> (n, T, n_vars); ``events`` one per stream.
+        Every override gets ``Z`` as a float array and ``events`` as a list, checked by
+        :func:`check_streams` (a batch of streams of one length and one event record each)."""
+        Z, events = check_streams(Z, events, self.problem_)
         return np.stack([self.estimate(z, e) for z, e in zip(Z, events)])
 
     def stream_failures(self, state) -> list[dict]:
@@ -306,7 +308,7 @@ class Estimator(abc.ABC):
         """What the harness scores: the estimates of ``estimate_many`` and each stream's failures.
         Default: ``estimate_many`` where ``stream_failures`` is not overridden (nothing can fail),
         else the ``step`` loop of each stream, with its final state's failures."""
-        events = events if events is not None else [None] * len(Z)
+        Z, events = check_streams(Z, events, self.problem_)
         if type(self).stream_failures is Estimator.stream_failures:
             return StreamEstimates(self.estimate_many(Z, events), [[] for _ in range(len(Z))])
         outs, failures = [], []
@@ -418,13 +420,48 @@ class Resumable(abc.ABC):
         """Free an unfinished run's training data without keeping anything (a search's losers)."""
 
 
-def _guarded(fn):
+def check_streams(Z, events=None, problem: Problem | None = None):
+    """(Z (n, T, 3k) float array, events: a list of one record per stream) of a batch of streams,
+    or a DsebenchError that names what does not fit: streams of different lengths, a shape other
+    than (streams, frames, channels), channels other than the problem's, or another number of
+    event records than streams."""
+    if not isinstance(Z, np.ndarray):
+        streams = list(Z)
+        lengths = [len(z) for z in streams]
+        odd = next((i for i, n in enumerate(lengths) if n != lengths[0]), None)
+        if odd is not None:
+            raise DsebenchError(f"a batch of streams needs one length: stream 0 has {lengths[0]} frames and stream "
+                                f"{odd} has {lengths[odd]}; run streams of other lengths apart (estimate)")
+        try:
+            Z = np.asarray(streams, dtype=float)
+        except ValueError:
+            raise DsebenchError("a batch of streams needs one number of channels in every frame") from None
+    Z = np.asarray(Z, dtype=float)
+    if Z.ndim != 3:
+        raise DsebenchError(f"a batch of streams is (streams, frames, channels); got an array of shape {Z.shape}")
+    if problem is not None and Z.shape[2] != problem.n_channels:
+        raise DsebenchError(f"the streams have {Z.shape[2]} channels per frame; the problem's "
+                            f"{len(problem.layout)} PMUs give {problem.n_channels}")
+    events = [None] * len(Z) if events is None else list(events)
+    if len(events) != len(Z):
+        raise DsebenchError(f"{len(events)} event records for {len(Z)} streams: give one (an EventInfo or None) "
+                            "per stream, in the streams' order")
+    return Z, events
+
+
+def _guarded(fn, batch: bool = False):
+    """``fn`` refusing an unfitted estimator; with ``batch`` (estimate_many, run_streams) also
+    checking its streams and events (:func:`check_streams`) before ``fn`` sees them."""
     import functools
 
     @functools.wraps(fn)
     def wrapper(self, *args, **kwargs):
         if not hasattr(self, "problem_"):
             self.check_fitted()
+        if batch:
+            Z, events = check_streams(args[0] if args else kwargs.pop("Z"),
+                                      args[1] if len(args) > 1 else kwargs.pop("events", None), self.problem_)
+            args = (Z, events) + tuple(args[2:])
         return fn(self, *args, **kwargs)
 
     wrapper._fit_guarded = True

@@ -11,6 +11,8 @@ tables of process noise (``Q_BASE``), initial spread (``P0_BASE``) and PMU accur
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from dsebench.grid_models.dynamics import GridModel, Topology
@@ -118,7 +120,21 @@ class GridProcess:
         if ctx.z_bus is not None:  # ZIP loads: the full nonlinear network
             return self.m.network(x, ctx)[:, self.cols]
         e = self.m.emf(x, ctx)[0] if emf is None else emf[0]
-        return e @ self.m_pmu[id(ctx)]
+        m_pmu = self.m_pmu[id(ctx)]
+        if m_pmu.ndim == 2:
+            return e @ m_pmu
+        g = m_pmu.shape[0]  # a grouped context (:meth:`grouped`): one map per group of rows
+        return np.matmul(e.reshape(g, e.shape[0] // g, -1), m_pmu).reshape(e.shape[0], -1)
+
+    def grouped(self, procs, ctxs, rows: int):
+        """(process, context) that evaluate ``rows`` consecutive batch rows per group g in
+        ``ctxs[g]``, a context of ``procs[g]`` (processes of one model and layout, as the streams
+        of one cell): the batched form of this process's functions, equal to each process's own
+        to rounding. :mod:`dsebench.estimators.lockstep` advances streams with it."""
+        gctx = self.m.grouped_context(ctxs, rows)
+        batch = copy.copy(self)
+        batch.m_pmu = {id(gctx): np.stack([p.m_pmu[id(c)] for p, c in zip(procs, ctxs)])}
+        return batch, gctx
 
     def rhs(self, y, ctx):
         x, z = y[:, : self.nx], y[:, self.nx:]
@@ -126,7 +142,7 @@ class GridProcess:
         _, (_, emf) = self.m.derivative(x, ctx, return_aux=True, out=out[:, : self.nx])
         v = self._v_pmu(x, ctx, emf)
         # the lag: Tf dz/dt = theta - z, with theta the bus angle nearest z
-        out[:, self.nx:] = _wrap_rad(np.angle(v) - z) / self.tf
+        out[:, self.nx:] = self.m.lag_rate(v, z, self.tf)
         return out
 
     def _rk4(self, y, ctx, h):
@@ -162,8 +178,8 @@ class GridProcess:
         Phi(A_i h_i); A_i is taken where a sub-step starts when an event splits the frame, else
         once at the frame's start."""
         y = np.array(y, dtype=float)
-        subs = self._substeps(t0, t1)
-        if len({id(c) for c, _ in subs}) == 1 and np.ptp([h for _, h in subs]) < EPS_T:
+        subs, one_jacobian = self.frame_plan(t0, t1)
+        if one_jacobian:
             # no event inside the frame: one Jacobian, at the frame's start, for its equal sub-steps
             # (F = Phi(A h)^k; the sub-steps' own Jacobians differ by O(h), and cost 1 ms each at n = 149)
             ctx, h = subs[0]
@@ -191,7 +207,10 @@ class GridProcess:
 
     def measure(self, y, t):
         """PMU channels (B, 3k): V p.u., theta deg, f p.u. at the PMU buses, state y at time t."""
-        ctx = self.ctx_before(t)
+        return self.measure_in(y, self.ctx_before(t))
+
+    def measure_in(self, y, ctx):
+        """:meth:`measure` in the topology ``ctx``."""
         x, z = y[:, : self.nx], y[:, self.nx:]
         v = self._v_pmu(x, ctx)
         theta = z + _wrap_rad(np.angle(v) - z)  # the angle nearest the lag state z
@@ -207,11 +226,18 @@ class GridProcess:
 
         (Forward, not central: half the model calls, and a truncation error ~eps |f''| that is
         1e-6 of the slopes, far below what the filter's Q allows for; tests compare both.)"""
-        n = len(y)
+        pert, eps = self.jacobian_rows(y, eps)
+        return self.jacobian_from(y, self.rhs(pert, ctx), eps, ctx)
+
+    def jacobian_rows(self, y, eps=None):
+        """(the states (rows, n) whose rhs :meth:`jacobian_rhs` differences, the steps eps (n,))."""
         eps = 1e-6 * (1.0 + np.abs(y)) if eps is None else eps
+        return np.concatenate([y + self._jac[1] * eps, y[None]]), eps
+
+    def jacobian_from(self, y, f, eps, ctx):
+        """A from the rhs ``f`` of :meth:`jacobian_rows`'s states (and, at a limit, more calls in ``ctx``)."""
+        n = len(y)
         singles, pattern, rows, cols, src = self._jac
-        pert = np.concatenate([y + pattern * eps, y[None]])
-        f = self.rhs(pert, ctx)
         f0 = f[-1]
         D = self._wrap_lag_rates(f[:-1] - f0)
         A = np.zeros((n, n))
@@ -242,6 +268,16 @@ class GridProcess:
         d[..., self.nx:] = _wrap_rad(d[..., self.nx:] * self.tf) / self.tf
         return d
 
+    def network(self, x, t):
+        """Bus voltage phasors (B, n_bus) of states x (B, nx) at time t (the interval ending at t)."""
+        return self.m.network(x, self.ctx_before(t))
+
+    def frame_plan(self, t0, t1):
+        """(ctx, h) of each sub-step from t0 to t1 and whether one Jacobian serves them all (no event
+        inside the frame, equal sub-steps): the plan :meth:`propagate_linearized` follows."""
+        subs = self._substeps(t0, t1)
+        return subs, len({id(c) for c, _ in subs}) == 1 and np.ptp([h for _, h in subs]) < EPS_T
+
     def transition(self, y, t0, t1):
         """F, the linearisation of the RK4 sub-steps from t0 to t1 along the trajectory from y."""
         return self.propagate_linearized(y, t0, t1)[1]
@@ -250,11 +286,20 @@ class GridProcess:
         """H = d measure / dy (3k, n) by forward differences in the states the PMUs see: the
         subtransient EMF's (delta and the four fluxes) and the PMU lag states; the other columns
         (speeds, exciters, governors) are exactly zero, since V and theta depend on the EMFs only."""
+        pert, eps = self.measure_jacobian_rows(y)
+        return self.measure_jacobian_from(y, self.measure(pert, t), eps)
+
+    def measure_jacobian_rows(self, y):
+        """(the states (rows, n) whose measurements :meth:`jacobian_measure` differences, the steps)."""
         cols = self.h_cols
         eps = 1e-6 * (1.0 + np.abs(y[cols]))
         pert = np.repeat(y[None], len(cols) + 1, axis=0)
         pert[np.arange(len(cols)), cols] += eps
-        h = self.measure(pert, t)
+        return pert, eps
+
+    def measure_jacobian_from(self, y, h, eps):
+        """H from the measurements ``h`` of :meth:`measure_jacobian_rows`'s states."""
+        cols = self.h_cols
         d = h[:-1] - h[-1]
         d[:, 1::3] = _wrap_deg(d[:, 1::3])
         k = self.m.omega_b * self.tf  # f - 1 = (theta - z)/(omega_b Tf), also an angle in disguise

@@ -61,6 +61,10 @@ Disturbance rules, when the filter is not told the fault (events ``breakers`` or
   that is far off.
 - disturbed frames stay out of the divergence watch's innovation window.
 
+Streams: ``step`` advances one stream; ``run_streams`` (and ``estimate_many``) advance every stream of
+a cell together, one frame at a time, each frame's model evaluations batched over the streams
+(:mod:`dsebench.estimators.lockstep`): the same estimates to rounding, fewer and larger model calls.
+
 Failures: a filter whose state or covariance becomes non-finite or physically implausible
 (a speed 20 % off nominal, a flux beyond 5 p.u.), whose covariance cannot be repaired, or
 whose normalised innovation squared, averaged over 25 frames, stays above 100 times the
@@ -72,15 +76,17 @@ time; its later estimates are NaN; it never raises. The layout's linearised obse
 
 from __future__ import annotations
 
+import functools
 
 import numpy as np
 from scipy.stats import chi2
 
-from .base import GRID_MODEL, Estimator, check_rules, in_range
+from .base import GRID_MODEL, Estimator, StreamEstimates, check_rules, in_range
 from .events import as_event_info
 from .grid_process import EPS_T, P0_BASE, Q_BASE, R_FLOOR, GridProcess, _wrap_deg
 from .kalman_core import (BatchUKF, CovarianceError, cho_nis, ekf_predict, ekf_update, make_ekf, make_points,
                           nis, repair_covariance)
+from .lockstep import ProcessBatch, run_frame, run_frames
 from .observability import analyse, describe, misspecified_model
 
 #: a state outside these bounds is a diverged filter, whatever its covariance says
@@ -104,6 +110,13 @@ DIST_MAX_FRAMES = 15
 REANCHOR = 1.0
 RECOVER_FRAMES = 10
 HUBER_C = 1.345
+
+
+@functools.lru_cache(maxsize=4096)
+def _chi2_point(q: float, dof: int) -> float:
+    """chi2.ppf(q, dof), kept: scipy's ppf costs 0.2 ms a call, and the filters ask it every frame
+    for one of a few channel counts."""
+    return float(chi2.ppf(q, dof))
 
 
 class _KalmanBase(Estimator):
@@ -227,11 +240,35 @@ class _KalmanBase(Estimator):
                 "failure": None, "theta_out": None, "zf": None, "filter": self._new_filter(proc),
                 "handling": handling, "disturbed": 0, "n_disturbed": 0, "n_reanchored": 0, "recovering": 0}
 
+    def run_streams(self, Z, events=None):
+        """Every stream of the batch advanced together, one frame at a time: each frame's model
+        evaluations (propagation, Jacobians, measurements) batched over the streams
+        (:func:`dsebench.estimators.lockstep.run_frames`). The estimates and failures equal those of
+        the ``step`` loop of each stream to rounding."""
+        states = [self.init_state(e) for e in events]
+        out = np.empty((Z.shape[0], Z.shape[1], len(self.out_src_)))
+        batch = ProcessBatch()
+        for t in range(Z.shape[1]):
+            frames = [self._frame(st, Z[i, t]) for i, st in enumerate(states)]
+            for i, (st, x) in enumerate(run_frames(frames, batch)):
+                states[i], out[i, t] = st, x
+        return StreamEstimates(out, [list(self.stream_failures(st)) for st in states])
+
+    def estimate_many(self, Z, events=None):
+        """The estimates of :meth:`run_streams` (the streams in lockstep)."""
+        return self.run_streams(Z, events).X
+
     def stream_failures(self, state):
         """The stream's divergence, if it diverged: its state carries it from that frame on."""
         return [state["failure"]] if state["failure"] is not None else []
 
     def step(self, state, z_t):
+        return run_frame(self._frame(state, z_t))
+
+    def _frame(self, state, z_t):
+        """One frame of :meth:`step` as a generator that yields its model evaluations as requests
+        (:mod:`dsebench.estimators.lockstep`): served one by one by ``step``, batched over the
+        streams of a cell by :meth:`run_streams`."""
         st = dict(state)
         proc = st["proc"]
         z = np.asarray(z_t, dtype=float)
@@ -241,14 +278,14 @@ class _KalmanBase(Estimator):
         t = st["k"] * self.dt_
         try:
             if st["k"] == 0:
-                st["y"] = self._align_angles(proc, st["y"], z)
+                st["y"] = yield from self._align_angles(proc, st["y"], z)
             else:
-                st["y"], st["P"] = self._predict(st, proc, t - self.dt_, t)
+                st["y"], st["P"] = yield from self._predict(st, proc, t - self.dt_, t)
                 if st["handling"] and np.any((proc.seg_t > t - self.dt_ + EPS_T) & (proc.seg_t <= t + EPS_T)):
                     self._reanchor(st)  # a breaker operation in this frame: the topology just changed
             keep = self._usable_channels(z)
             if keep.size:
-                st["y"], st["P"], value, disturbed = self._update(st, proc, z, keep, t)
+                st["y"], st["P"], value, disturbed = yield from self._update(st, proc, z, keep, t)
                 self._track_disturbance(st, disturbed)
                 if not disturbed:  # the divergence watch judges the frames the model should explain
                     st["nis"] = (st["nis"] + [value / keep.size])[-NIS_WINDOW:]
@@ -260,7 +297,7 @@ class _KalmanBase(Estimator):
             st["failure"] = {"kind": "diverged", "t": t, "reason": why}
             st["k"] += 1
             return st, np.full(len(self.out_src_), np.nan)
-        out = self._outputs(st, proc, t)
+        out = yield from self._outputs(st, proc, t)
         st["k"] += 1
         return st, out
 
@@ -271,7 +308,7 @@ class _KalmanBase(Estimator):
         DIST_MAX_FRAMES frames in a row: longer than any fault stays on, a disturbance is a lasting
         model error, which the divergence watch must judge instead."""
         return (st["handling"] and st["k"] > 0 and st["disturbed"] < DIST_MAX_FRAMES
-                and d2 > DIST_FACTOR * chi2.ppf(1.0 - DIST_P, m))
+                and d2 > DIST_FACTOR * _chi2_point(1.0 - DIST_P, m))
 
     def _track_disturbance(self, st, disturbed):
         if disturbed:
@@ -324,7 +361,7 @@ class _KalmanBase(Estimator):
         ok = np.isfinite(theta)
         if not ok.any():
             return y
-        model_theta = proc.measure(y[None], 0.0)[0, 1::3]
+        model_theta = (yield (proc, "measure", y[None], 0.0))[0, 1::3]
         shift = np.deg2rad(np.mean(_wrap_deg(theta[ok] - model_theta[ok])))
         y = y.copy()
         y[proc.m.idx["delta"]] += shift
@@ -344,7 +381,7 @@ class _KalmanBase(Estimator):
         if len(st["nis"]) == NIS_WINDOW:
             # each entry is NIS / m (per channel); a consistent filter averages 1. The bound is the
             # 99.9 % point of chi2(3 W)/(3 W), the widest band of any layout (one PMU, 3 channels)
-            bound = chi2.ppf(0.999, 3 * NIS_WINDOW) / (3 * NIS_WINDOW)
+            bound = _chi2_point(0.999, 3 * NIS_WINDOW) / (3 * NIS_WINDOW)
             avg = float(np.mean(st["nis"]))
             if avg > NIS_FACTOR * bound:
                 return f"normalised innovation {avg:.3g} per channel over {NIS_WINDOW} frames (bound {bound:.3g})"
@@ -355,8 +392,7 @@ class _KalmanBase(Estimator):
         m = self.filter_model_
         y = st["y"]
         x = y[: proc.nx]
-        ctx = proc.ctx_before(t)
-        v = m.network(x[None], ctx)[0]
+        v = (yield (proc, "network", x[None], t))[0]
         ang = np.angle(v)
         prev = st["theta_out"]
         theta = ang if prev is None else prev + np.angle(np.exp(1j * (ang - prev)))
@@ -407,7 +443,7 @@ class EKF(_KalmanBase):
 
     def _predict(self, st, proc, t0, t1):
         y, P = st["y"], st["P"]
-        y1, F = proc.propagate_linearized(y, t0, t1)
+        y1, F = yield (proc, "propagate_linearized", y, t0, t1)
         kf = st["filter"]
         kf.x, kf.P = y.copy(), P.copy()
         ekf_predict(kf, y1, F, np.diag(self.q_**2))
@@ -416,8 +452,8 @@ class EKF(_KalmanBase):
     def _update(self, st, proc, z, keep, t):
         kf = st["filter"]
         y, P = st["y"], st["P"]
-        H_all = proc.jacobian_measure(y, t)
-        h_all = proc.measure(y[None], t)[0]
+        H_all = yield (proc, "jacobian_measure", y, t)
+        h_all = (yield (proc, "measure", y[None], t))[0]
         r2 = self.r_**2
         res = z - h_all
         res[1::3] = _wrap_deg(res[1::3])
@@ -505,9 +541,8 @@ class UKF(_KalmanBase):
     def _predict(self, st, proc, t0, t1):
         kf = st["filter"]
         kf.x, kf.P = st["y"].copy(), st["P"].copy()
-        kf._fx_batch = lambda sig, dt: proc.propagate(sig, t0, t1)
         kf.Q = np.diag(self.q_**2)
-        kf.predict()
+        kf.predict_from((yield (proc, "propagate", kf.prior_sigmas(), t0, t1)))
         return kf.x.copy(), kf.P.copy()
 
     def _update(self, st, proc, z, keep, t):
@@ -517,10 +552,9 @@ class UKF(_KalmanBase):
             kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
         kf.theta_mask["theta"] = (keep % 3) == 1
         r2 = self.r_**2
-        measure = lambda s: proc.measure(s, t)  # noqa: E731
+        sig_h = yield (proc, "measure", kf.sigmas_f, t)  # measured once: the update below reuses them
+        measure = lambda s: sig_h  # noqa: E731  (the update measures these same sigma points)
         if st["handling"] and st["k"] > 0:
-            sig_h = proc.measure(kf.sigmas_f, t)  # measured once: the update below reuses them
-            measure = lambda s: sig_h  # noqa: E731  (the update measures these same sigma points)
             nu, S = self._innovation(kf, sig_h[:, keep], z, keep, r2)
             d2 = nis(nu, S)
             if self._is_disturbed(st, d2, keep.size):  # a fault the model does not know of: predict only

@@ -85,6 +85,20 @@ class BatchUKF(UnscentedKalmanFilter):
         P = (y * Wc[:, None]).T @ y
         return x, (P if noise_cov is None else P + noise_cov)
 
+    def prior_sigmas(self):
+        """The sigma points of (x, P) that :meth:`predict` propagates: its part before the model."""
+        return self.points_fn.sigma_points(self.x, self.P)
+
+    def predict_from(self, sigmas_f):
+        """:meth:`predict`'s part after the model, from the propagated sigma points ``sigmas_f``
+        (N, n): the prior (x, P) by the unscented transform plus Q, and its new sigma points, as
+        filterpy's predict. A caller that batches the model over many filters (one frame of many
+        streams in lockstep) calls :meth:`prior_sigmas`, the model, then this."""
+        self.sigmas_f = np.asarray(sigmas_f, dtype=float)
+        self.x, self.P = self._ut_state(self.sigmas_f, self.Wm, self.Wc, self.Q)
+        self.sigmas_f = self.points_fn.sigma_points(self.x, self.P)
+        self.x_prior, self.P_prior = np.copy(self.x), np.copy(self.P)
+
     def compute_process_sigmas(self, dt, fx=None, **fx_args):
         sigmas = self.points_fn.sigma_points(self.x, self.P)
         self.sigmas_f = np.asarray(self._fx_batch(sigmas, dt), dtype=float)

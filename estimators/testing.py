@@ -153,7 +153,9 @@ def check_step_loop_equals_estimate(est, data):
 def check_run_streams(est, data):
     """run_streams, what the harness scores, gives estimate_many's estimates and one list of failures
     per stream (dicts with kind, t, reason), and keeps nothing on the estimator: no attribute
-    appears or changes, so a fitted estimator scores any number of worlds without a reset."""
+    appears or changes, so a fitted estimator scores any number of worlds without a reset. Both
+    refuse, with a DsebenchError, a batch of streams of different lengths and an events list
+    that does not match the streams (the base class checks them: ``check_streams``)."""
     e = _fit(est, data)
     before = {k: repr(v) for k, v in vars(e).items()}
     run = e.run_streams(data.test.Z, data.test.events)
@@ -167,6 +169,17 @@ def check_run_streams(est, data):
     assert all({"kind", "t", "reason"} <= set(f) for fs in run.failures for f in fs), \
         "a failure must name its kind, time t and reason"
     assert set(vars(e)) == set(before), "run_streams set attributes on the estimator"
+    from dsebench.grid_models.errors import DsebenchError
+
+    ragged = [data.test.Z[0], data.test.Z[1][:-1]]
+    for Z, events, what in ((ragged, data.test.events[:2], "streams of different lengths"),
+                            (data.test.Z, data.test.events[:1], "fewer event records than streams")):
+        for call in (e.run_streams, e.estimate_many):
+            try:
+                call(Z, events)
+            except DsebenchError:
+                continue
+            raise AssertionError(f"{call.__name__} accepted {what}: it must raise a DsebenchError that names them")
 
 
 def check_resumable_equals_one_fit(est, data):

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from . import kernel as _kernel
 from .errors import CaseDataError
 from .model_specs import ModelSpec, Param, column
 
@@ -96,6 +97,24 @@ class Controller:
         """(block name, lower limits, upper limits) of each non-windup limited block (none by default)."""
         return []
 
+    def compiled(self, x, dx, ref, u, xad=None, **phasors):
+        """:meth:`derivative` by the compiled kernel (:mod:`dsebench.grid_models.kernel`), the same numbers
+        to rounding: an exciter's ``u`` is every machine's |Vt| (B, n_gen), a governor's the state index
+        of every machine's speed; the kernel reads its devices' own through ``owners``."""
+        raise NotImplementedError
+
+    def state_cols(self, name: str, have=None) -> np.ndarray:
+        """The state index of block ``name`` for each device (-1 where a device has no such state), as
+        the compiled kernel reads it; ``have``: the devices with the state (default all)."""
+        key = ("cols", name)
+        cache = self.__dict__.setdefault("_kernel_cols", {})
+        if key not in cache:
+            s = self.sl[name]
+            cols = np.full(self.n, -1, dtype=np.int64)
+            cols[np.arange(self.n) if have is None else have] = np.arange(s.start, s.stop)
+            cache[key] = cols
+        return cache[key]
+
     def clamp(self, x):
         """Hold the non-windup states inside their limits (in place)."""
         for name, lo, hi in self.limited():
@@ -119,6 +138,11 @@ def transducer(x, dx, block, vt, tr, t_r):
     vm[:, tr] = x[:, block]
     dx[:, block] = (vt[:, tr] - x[:, block]) / t_r[tr]
     return vm
+
+
+def _by_device(xad):
+    """XadIfd (B, n) of a controller's devices for the kernel (a placeholder where it is not used)."""
+    return np.zeros((1, 1)) if xad is None else np.ascontiguousarray(xad)
 
 
 def _lead_lag(x, u, t_lead, t_lag):
@@ -223,6 +247,13 @@ class IEEET1(Controller):
         dx[:, sl["xf"]] = (kf_tf * efd - xf) / self.TF
         return efd
 
+    def compiled(self, x, dx, vref, vabs, xad=None):
+        c = self.state_cols
+        return _kernel.compiled().ieeet1(
+            x, dx, vref, vabs, self.owners, c("vr"), c("efd"), c("xf"), c("vm", self.tr), c("ll", self.ll), self.TR,
+            self.KA, self.TA, self.VRMIN, self.VRMAX, self.KE, self.TE, self.KF, self.TF, self.TB, self.TC,
+            self._has_sat, self.sat_a, self.sat_b)
+
     def limited(self):
         return [("vr", self.VRMIN, self.VRMAX)]
 
@@ -290,6 +321,11 @@ class SEXS(Controller):
         d = (self.K * y - efd) / self.TE
         dx[:, self.sl["sexs_efd"]] = _hold_at_limits(d, efd, self.EMIN, self.EMAX)
         return np.clip(efd, self.EMIN, self.EMAX)
+
+    def compiled(self, x, dx, vref, vabs, xad=None):
+        c = self.state_cols
+        return _kernel.compiled().sexs(x, dx, vref, vabs, self.owners, c("sexs_ll"), c("sexs_efd"), self.TATB,
+                                       self.TB, self.K, self.TE, self.EMIN, self.EMAX)
 
     def limited(self):
         return [("sexs_efd", self.EMIN, self.EMAX)]
@@ -377,6 +413,13 @@ class EXST1(Controller):
         dx[:, sl["st1_va"]] = (self.KA * y - va) / self.TA
         dx[:, sl["st1_xf"]] = (kf_tf * efd - xf) / self.TF
         return efd
+
+    def compiled(self, x, dx, vref, vabs, xad=None):
+        c = self.state_cols
+        return _kernel.compiled().exst1(
+            x, dx, vref, vabs, self.owners, _by_device(xad), c("st1_vm", self.tr), c("st1_ll", self.ll),
+            c("st1_va"), c("st1_xf"), xad is not None, self.TR, self.VIMAX, self.VIMIN, self.TC, self.TB, self.KA,
+            self.TA, self.VRMAX, self.VRMIN, self.KC, self.KF, self.TF)
 
     def limited(self):
         return []  # no non-windup state: the limit acts on the output
@@ -512,6 +555,17 @@ class ESST3A(Controller):
         dx[:, sl["st3_vm"]] = _hold_at_limits(d, vm, self.VMMIN, self.VMMAX)
         return efd
 
+    def compiled(self, x, dx, vref, vabs, xad=None, vt_c=None, it_c=None):
+        c = self.state_cols
+        if vt_c is None:  # a potential source at the terminal voltage alone (no current), as _phasors
+            vt_c = vabs[:, self.owners].astype(complex)
+            it_c = np.zeros_like(vt_c)
+        return _kernel.compiled().esst3a(
+            x, dx, vref, vabs, self.owners, _by_device(xad), np.ascontiguousarray(vt_c), np.ascontiguousarray(it_c),
+            c("st3_vc", self.tr), c("st3_ll", self.ll), c("st3_vr", self.ta), c("st3_vm"), xad is not None, self.TR,
+            self.VIMAX, self.VIMIN, self.KM, self.TC, self.TB, self.KA, self.TA, self.VRMAX, self.VRMIN, self.KG,
+            self.VBMAX, self.KC, self.VGMAX, self.TM, self.VMMAX, self.VMMIN, self.kp_c, self.ki_c)
+
     def limited(self):
         return [("st3_vr", self.VRMIN[self.ta], self.VRMAX[self.ta]), ("st3_vm", self.VMMIN, self.VMMAX)]
 
@@ -563,6 +617,11 @@ class TGOV1(Controller):
         dx[:, sl["p1"]] = _hold_at_limits(dp1, p1, self.VMIN, self.VMAX)
         dx[:, sl["x2"]] = (p1 - x2) / self.T3
         return x2 + self.T2 / self.T3 * (np.clip(p1, self.VMIN, self.VMAX) - x2) - self.Dt * dw
+
+    def compiled(self, x, dx, p0, i_omega):
+        c = self.state_cols
+        return _kernel.compiled().tgov1(x, dx, p0, i_omega, self.owners, c("p1"), c("x2"), self.R, self.T1,
+                                        self.VMAX, self.VMIN, self.T2, self.T3, self.Dt)
 
     def limited(self):
         return [("p1", self.VMIN, self.VMAX)]
@@ -665,6 +724,13 @@ class IEEEG1(Controller):
                 u[:, have] = xs
             pm = pm + self.k_hp[s] * u
         return pm
+
+    def compiled(self, x, dx, p0, i_omega):
+        c = self.state_cols
+        stages = np.stack([c(f"g1_x{4 + s}", self.stage[s]) for s in range(4)])
+        return _kernel.compiled().ieeeg1(x, dx, p0, i_omega, self.owners, c("g1_ll", self.lag), c("g1_gv"), stages,
+                                         self.K, self.T1, self.T2, self.T3, self.UO, self.UC, self.PMAX, self.PMIN,
+                                         np.ascontiguousarray(self.t_stage), np.ascontiguousarray(self.k_hp))
 
     def limited(self):
         return [("g1_gv", self.PMIN, self.PMAX)]

@@ -72,6 +72,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernel as _kernel
 from .case import GridCase
 from .controllers import BY_MODEL, CONTROLLERS, quadratic_fit
 from .errors import CaseDataError, DsebenchError
@@ -80,6 +81,19 @@ from .network import make_ybus
 from .powerflow import run_powerflow
 
 GEN_STATES = ("delta", "omega", "psifd", "psi1d", "psi1q", "psi2q")
+#: the forms of the model's arithmetic: numba's compiled kernel (:mod:`.kernel`) or whole-array numpy
+KERNELS = ("numba", "numpy")
+
+
+def check_kernel(kernel: str | None) -> str:
+    """``kernel``, or where None the environment's ``DSEBENCH_KERNEL`` (default numba), checked."""
+    import os
+
+    name = kernel if kernel is not None else os.environ.get("DSEBENCH_KERNEL", "numba")
+    if name not in KERNELS:
+        where = "kernel" if kernel is not None else "the environment variable DSEBENCH_KERNEL"
+        raise DsebenchError(f"{where} = {name!r}: the model's kernel is one of {', '.join(KERNELS)}")
+    return name
 #: the machine models the simulator integrates (GENROU with its four fluxes, GENSAL with three: no psi1q;
 #: GENCLS: delta and omega only)
 MACHINE_MODELS = ("GENROU", "GENSAL", "GENCLS")
@@ -161,7 +175,9 @@ class OperatingPoint:
 class Context:
     """What a batch evaluation needs beside the state: stacked network maps and references.
 
-    Arrays have a leading axis of length 1 (broadcast over the batch) or batch.
+    Arrays have a leading axis of length 1 (broadcast over the batch) or batch. The network maps
+    may also have G groups (:meth:`GridModel.grouped_context`): a batch of B = G P rows in which
+    each run of P consecutive rows shares one network, as P sigma points of one of G filters do.
     """
 
     m_gen: np.ndarray  # (B|1, n_gen, n_gen)
@@ -199,8 +215,9 @@ class GridModel:
     runs in one loop, in their order, with no model special-cased here.
     """
 
-    def __init__(self, case: GridCase, load_model="impedance", zip_vmin: float = 0.7):
+    def __init__(self, case: GridCase, load_model="impedance", zip_vmin: float = 0.7, kernel: str | None = None):
         self.case = case
+        self.kernel = check_kernel(kernel)
         self.base_mva = case.base_mva
         self.omega_b = 2 * np.pi * case.frequency_hz
         self.bus_pos = case.bus_index()
@@ -565,11 +582,34 @@ class GridModel:
             e_cls=np.stack([o.e_cls for o in ops]),
         )
 
+    @staticmethod
+    def grouped_context(ctxs, rows: int) -> Context:
+        """One Context for G = len(ctxs) groups of ``rows`` consecutive batch rows, group g in
+        ``ctxs[g]`` (each a Context of one pair, leading axis 1): its network maps are stacked
+        (G, ...), its references repeated to one row per batch row (G rows, ...). Evaluations on it
+        equal those on each group's own Context to rounding (the same products, batched)."""
+        def stack(name, repeat):
+            arrs = [getattr(c, name) for c in ctxs]
+            if arrs[0] is None:
+                return None
+            out = np.concatenate(arrs)
+            return np.repeat(out, rows, axis=0) if repeat and rows > 1 else out
+        maps = {k: stack(k, False) for k in ("m_gen", "m_bus", "z_bus")}
+        refs = {k: stack(k, True) for k in ("vref", "p0", "efd0", "pm0", "load_i", "load_p", "v0_abs", "e_cls")}
+        return Context(**maps, **refs)
+
     def emf(self, x, ctx: Context | None = None):
         """Subtransient EMFs: (E''_net (B, n_gen) complex, network frame; psi''d, psi''q; rotation).
 
         A classical machine's EMF is its constant |E'| on the q axis (``ctx.e_cls``; ``ctx`` is
         needed only when the case has GENCLS machines)."""
+        if self.kernel == "numba":
+            t = self._kernel_tables()
+            e_cls = ctx.e_cls if ctx is not None else t["no_cls"]
+            if not self._fld_all and ctx is None:
+                raise DsebenchError("the EMF of a classical machine (GENCLS) needs the operating context")
+            return _kernel.compiled().emf(x, t["i_delta"], self.fld, t["i_psifd"], t["i_psi1d"], t["i_psi1q"],
+                                          t["i_psi2q"], self.gd1, self.gq1, self.cls, e_cls)
         i = self.sl
         delta = x[:, i["delta"]]
         psi_dpp = self.gd1 * x[:, i["psifd"]] + (1 - self.gd1) * x[:, i["psi1d"]]
@@ -639,17 +679,26 @@ class GridModel:
             vt = _apply(ctx.m_gen, e)
         else:
             vt = self._zip_solve(e, ctx)[:, self.gen_bus]
-        i_m = (e - vt) * self._inv_jxpp  # machine base: (E'' - V) / jX''d with X'' on the machine base
-        idq = i_m * np.conj(rot)
-        id_, iq = idq.real, idq.imag
-        te = psi_dpp * iq - psi_qpp * id_
+        compiled = self.kernel == "numba"
+        if compiled:
+            i_m, id_, iq, te, vabs = _kernel.compiled().currents(e, vt, rot, self._inv_jxpp, psi_dpp, psi_qpp)
+        else:
+            i_m = (e - vt) * self._inv_jxpp  # machine base: (E'' - V) / jX''d with X'' on the machine base
+            idq = i_m * np.conj(rot)
+            id_, iq = idq.real, idq.imag
+            te = psi_dpp * iq - psi_qpp * id_
+            vabs = np.abs(vt)
 
         omega = x[:, i["omega"]]
         dx = np.empty_like(x) if out is None else out
-        efd = self._exciter_outputs(x, dx, ctx, vt, i_m, id_, psi_dpp, psi_qpp)
-        pm = self._governor_outputs(x, dx, ctx, omega)
         r = self._f  # the field machines' currents and field voltages (all of them: a view)
-        self._field_derivative(x, dx, id_[:, r], iq[:, r], efd[..., r], psi_dpp[:, r], psi_qpp[:, r])
+        fc = self._kernel_field_current(x, id_[:, r], psi_dpp[:, r], psi_qpp[:, r]) if compiled else None
+        efd = self._exciter_outputs(x, dx, ctx, vt, vabs, i_m, id_, psi_dpp, psi_qpp, None if fc is None else fc[0])
+        pm = self._governor_outputs(x, dx, ctx, omega)
+        if compiled:
+            self._kernel_field_derivative(x, dx, id_[:, r], iq[:, r], efd[..., r], fc)
+        else:
+            self._field_derivative(x, dx, id_[:, r], iq[:, r], efd[..., r], psi_dpp[:, r], psi_qpp[:, r])
         dx[:, i["delta"]] = self.omega_b * (omega - 1.0)
         dx[:, i["omega"]] = (pm / omega - te - self.D * (omega - 1.0)) / (2.0 * self.H)
         if return_aux:
@@ -667,20 +716,25 @@ class GridModel:
         sat_d, sat_q = self._saturation(psi_d, psi_q, eqp)
         return xad + sat_d, sat_q
 
-    def _exciter_outputs(self, x, dx, ctx, vt, i_m, id_, psi_dpp, psi_qpp):
+    def _exciter_outputs(self, x, dx, ctx, vt, vabs, i_m, id_, psi_dpp, psi_qpp, xad=None):
         """Efd (B|1, n_gen) of every machine: its exciter's output, each exciter's derivative written into
-        ``dx``; ``ctx.efd0`` where a machine has none."""
+        ``dx``; ``ctx.efd0`` where a machine has none. ``xad``: XadIfd of the field machines where the
+        caller has it (the compiled kernel), else computed here when an exciter needs it."""
         if not self.exciters:
             return ctx.efd0
-        vabs = np.abs(vt)
-        efd = xad = None
+        efd = None
+        compiled = self.kernel == "numba"
         for c in self.exciters:
             if c.needs_ifd and xad is None:
                 f = self._f
                 xad, _ = self.field_current(x, id_[:, f], psi_dpp[:, f], psi_qpp[:, f])
             ph = {"vt_c": vt[:, c.owners], "it_c": i_m[:, c.owners]} if c.needs_phasors else {}
-            out = c.derivative(x, dx, ctx.vref[..., c.ref], vabs if c.all_machines else vabs[:, c.owners],
-                               xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None, **ph)
+            xad_c = xad[:, self._fld_pos[c.owners]] if c.needs_ifd else None
+            if compiled:  # the kernel reads each device's |Vt| from the machines' through its owners
+                out = c.compiled(x, dx, ctx.vref[..., c.ref], vabs, xad_c, **ph)
+            else:
+                out = c.derivative(x, dx, ctx.vref[..., c.ref], vabs if c.all_machines else vabs[:, c.owners],
+                                   xad_c, **ph)
             efd = _scatter(efd, out, c, ctx.efd0, x.shape[0])
         return efd
 
@@ -689,9 +743,47 @@ class GridModel:
         into ``dx``; ``ctx.pm0`` where a machine has none."""
         pm = None
         for c in self.governors:
-            dw = (omega if c.all_machines else omega[:, c.owners]) - 1.0
-            pm = _scatter(pm, c.derivative(x, dx, ctx.p0[..., c.ref], dw), c, ctx.pm0, x.shape[0])
+            if self.kernel == "numba":  # the kernel reads each device's speed from the state
+                out = c.compiled(x, dx, ctx.p0[..., c.ref], self.idx["omega"])
+            else:
+                out = c.derivative(x, dx, ctx.p0[..., c.ref], (omega if c.all_machines else omega[:, c.owners]) - 1.0)
+            pm = _scatter(pm, out, c, ctx.pm0, x.shape[0])
         return ctx.pm0 if pm is None else pm
+
+    # ---- the compiled kernel's tables and calls (grid_models/kernel.py) ---------------------------
+    def _kernel_tables(self) -> dict:
+        """The state indices and constants the compiled kernel reads, built on first use."""
+        t = getattr(self, "_ktables", None)
+        if t is None:
+            i_psi1q = np.full(len(self.fld), -1, dtype=np.int64)
+            i_psi1q[self._fr] = self.idx["psi1q"]
+            t = {"i_delta": self.idx["delta"], "i_psifd": self.idx["psifd"], "i_psi1d": self.idx["psi1d"],
+                 "i_psi2q": self.idx["psi2q"], "i_psi1q": i_psi1q, "no_cls": np.zeros((1, 0)),
+                 "no_xad": np.zeros((1, 1)), "has_sat": bool(self._msat.size),
+                 "on_eqp": np.asarray(self._sat_on_eqp, dtype=bool)}
+            self._ktables = t
+        return t
+
+    def _kernel_field_current(self, x, id_f, psi_d, psi_q):
+        """(XadIfd, the q-axis saturation term) over the field machines, where an exciter or the field
+        equations need them, else None (the ieee39 form of dE'q/dt forms its own)."""
+        if self._eqp_first and not any(c.needs_ifd for c in self.exciters):
+            return None
+        t = self._kernel_tables()
+        return _kernel.compiled().field_current(
+            x, t["i_psifd"], t["i_psi1d"], np.ascontiguousarray(id_f), np.ascontiguousarray(psi_d),
+            np.ascontiguousarray(psi_q), self.Xd, self.Xdp, self.Xl, self.gd2, t["has_sat"], t["on_eqp"],
+            self.msat_a, self.msat_b, self.sat_kq)
+
+    def _kernel_field_derivative(self, x, dx, id_f, iq_f, efd_f, fc):
+        """The flux derivatives into dx; ``fc``: :meth:`_kernel_field_current`'s (XadIfd, saturation) or None."""
+        t = self._kernel_tables()
+        xad_f, sat_q = fc if fc is not None else (t["no_xad"], t["no_xad"])
+        _kernel.compiled().field_derivative(
+            x, dx, t["i_psifd"], t["i_psi1d"], t["i_psi1q"], t["i_psi2q"], np.ascontiguousarray(id_f),
+            np.ascontiguousarray(iq_f), np.ascontiguousarray(efd_f), xad_f, sat_q, self._eqp_first, self.Xd,
+            self.Xdp, self.Xl, self.Xq, self.Xqp, self.gd2, self.gq2, self.xq2, self.Td0p, self.Td0pp, self.Tq0p,
+            self.Tq0pp)
 
     def _field_derivative(self, x, dx, id_f, iq_f, efd_f, psi_d, psi_q):
         """The flux derivatives of the field machines (GENROU with or without saturation, GENSAL with
@@ -761,7 +853,7 @@ class GridModel:
             full_d[:, self.fld], full_q[:, self.fld] = d_psi_dpp, d_psi_qpp
             d_psi_dpp, d_psi_qpp = full_d, full_q
         de = rot * (-d_psi_qpp + 1j * d_psi_dpp) + 1j * dx[:, i["delta"]] * e
-        if ctx.m_bus.shape[0] == 1:
+        if ctx.m_bus.shape[0] == 1 or ctx.m_bus.shape[0] != x.shape[0]:  # one map, or one per group of rows
             v, dv = _apply(ctx.m_bus, e), _apply(ctx.m_bus, de)
         else:  # one batched product for both
             both = np.matmul(ctx.m_bus, np.stack([e, de], axis=-1))
@@ -787,6 +879,15 @@ class GridModel:
         out[:, 2::3] = f
         return out
 
+    def lag_rate(self, v, z, tf: float):
+        """dz/dt (B, k) of first-order lags z (rad) that follow the angles of the phasors v (B, k), time
+        constant tf (s): (theta - z)/tf with theta - z the angle difference wrapped to +-pi, the angle
+        nearest z (a PMU's frequency filter, as the Kalman filters model it)."""
+        if self.kernel == "numba":
+            return _kernel.compiled().lag_rate(v, z, tf)
+        a = np.angle(v) - z
+        return (a - (2 * np.pi) * np.round(a / (2 * np.pi))) / tf
+
     def coi_angle(self, x):
         """Centre-of-inertia rotor angle (B,), rad, weighted by H * S_mach."""
         w = self.H * self.mbase_ratio
@@ -810,10 +911,16 @@ def _scatter(acc, out, c, held, batch):
 
 
 def _apply(m, e):
-    """Batched complex matrix-vector product: m (B|1, r, c) times e (B, c) -> (B, r)."""
+    """Batched complex matrix-vector product: m (B|1, r, c) times e (B, c) -> (B, r); or m (G, r, c)
+    with B = G P, each run of P consecutive rows of e taking its group's matrix."""
     if m.shape[0] == 1:
         return e @ m[0].T
-    return np.matmul(m, e[..., None])[..., 0]
+    if m.shape[0] == e.shape[0]:
+        return np.matmul(m, e[..., None])[..., 0]
+    g = m.shape[0]
+    if e.shape[0] % g:
+        raise ValueError(f"a batch of {e.shape[0]} rows cannot be split into {g} groups")
+    return np.matmul(e.reshape(g, e.shape[0] // g, -1), m.transpose(0, 2, 1)).reshape(e.shape[0], -1)
 
 
 def _kron_last(y):

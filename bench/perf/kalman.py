@@ -1,12 +1,25 @@
-"""Benchmark: per-step latency of the EKF and UKF on the full model of a case, one CPU core.
+"""Benchmark: the EKF and UKF on the full model of a case, one CPU core: per-step latency of one
+stream, and throughput per scenario-frame of a cell's streams in lockstep.
 
-    python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layout A5] [--frames 150] [--profile]
+    python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layouts A1,A5] [--frames 150]
+                                [--streams 68] [--stream-frames 100] [--profile] [--markdown FILE]
 
-Prints p50/p99 per PMU frame (20 ms) of: our EKF and UKF (batched model calls), and as the
-baseline the straightforward filterpy loop: filterpy's UnscentedKalmanFilter calling the
-same process and measurement functions once per sigma point (and an EKF whose Jacobians are
-built one state at a time). Runs on one core: BLAS threads are pinned to 1 before numpy loads. ``--profile`` prints where
-the time of our filters' steps goes (cProfile, by own time).
+Latency: p50/p99 per PMU frame (20 ms) of one stream stepped frame by frame (a line fault at 1 s
+cleared at 1.1 s by opening the line, told), with the model's compiled kernel (numba, the default)
+and with its numpy form (the model before the kernel), the two alternating frame by frame (this
+machine's speed drifts by up to 2x between runs: only side-by-side figures compare); and as the
+baseline the straightforward filterpy loop (fx/hx per sigma point; an EKF with Jacobians one state
+at a time).
+
+Throughput: ``--streams`` scenarios (line faults across the case's lines, cleared by opening the
+line 40 to 180 ms later, told as breaker operations, C37.118 PMU errors), ``--stream-frames`` frames
+each, as the harness scores them: ``run_streams`` with the streams in lockstep (one batched model
+call per kind per frame) against the one-at-a-time loop of each stream's steps, each with both
+kernels, the four alternating over four parts of the streams; ms per scenario-frame, and the
+largest difference of the estimates from the numpy loop's (the code before this change).
+
+Runs on one core: BLAS threads are pinned to 1 before numpy loads. ``--profile`` prints where the
+time of our filters' steps goes (cProfile, by own time).
 """
 
 from __future__ import annotations
@@ -17,13 +30,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import platform  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter  # noqa: E402
 
 
-def _problem(layout_name, alpha=0.05, case_name="ieee39"):
+def _problem(layout_name, alpha=0.05, case_name="ieee39", kernel=None):
     from dsebench.estimators.base import Problem, Trajectories
     from dsebench.grid_models.dynamics import Fault, GridModel
     from dsebench.grid_models.io import load_case
@@ -32,7 +46,7 @@ def _problem(layout_name, alpha=0.05, case_name="ieee39"):
     from dsebench.grid_models.simulate import Scenario, simulate, variable_table
 
     case = load_case(case_name)
-    model = GridModel(case)
+    model = GridModel(case, kernel=kernel)
     layout = resolve_layout(layout_name, case)
     # ieee39: line 16-17; another case: its first line in service
     line = "16-17" if case_name == "ieee39" else next(
@@ -45,16 +59,6 @@ def _problem(layout_name, alpha=0.05, case_name="ieee39"):
     problem = Problem(tuple(layout), tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt),
                       0.02, noise_alpha=alpha, grid=model)
     return problem, Trajectories(Z, res.full_state(), [scen]), scen
-
-
-def _time_steps(est, Z, scen, frames):
-    state = est.init_state(scen)
-    times = []
-    for t in range(min(frames, len(Z))):
-        t0 = time.perf_counter()
-        state, _ = est.step(state, Z[t])
-        times.append(time.perf_counter() - t0)
-    return np.array(times[1:]) * 1e3  # the first frame has no predict
 
 
 def _naive_ukf_times(est, Z, scen, frames):
@@ -129,34 +133,135 @@ def _profile(name, est, Z, scen, frames):
     pstats.Stats(prof).sort_stats("tottime").print_stats(12)
 
 
+def _streams(case_name, layout_name, n, frames, kernel):
+    """(problem, Z (n, frames, 3k), events): n line faults told as breaker operations, C37.118 PMUs."""
+    from dsebench.estimators.base import Problem
+    from dsebench.estimators.events import EventInfo
+    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import PMUModel, channel_names, measure
+    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
+
+    case = load_case(case_name)
+    model = GridModel(case, kernel=kernel)
+    layout = resolve_layout(layout_name, case)
+    lines = [nm for nm, b in zip(model.branch_names, case.branches) if b.in_service and not b.transformer]
+    rng = np.random.default_rng(0)
+    scen = [Scenario(fault=Fault(branch=lines[i % len(lines)], location=float(rng.uniform(0.1, 0.9))), t_fault=0.2,
+                     t_clear=0.2 + float(rng.uniform(0.04, 0.18)), trip=True) for i in range(n)]
+    res = simulate(model, scen, duration=max(frames * 0.02, 0.5))
+    vt = variable_table(model)
+    names = [v["name"] for v in vt]
+    Z, _ = measure(res.full_state()[:, :frames], names, layout, PMUModel(error_model="c37.118"), seed=0)
+    problem = Problem(tuple(layout), tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
+                      grid=model, noise_model="c37.118")
+    return problem, Z, [EventInfo.from_scenario(sc, "breakers") for sc in scen]
+
+
+def _interleaved_steps(ests, Z, scen, frames):
+    """Per-frame times (ms) of one stream stepped by each estimator of ``ests`` (name -> fitted), the
+    estimators alternating frame by frame (in turn first), so that drift in the machine's speed falls
+    on all of them alike."""
+    states = {k: e.init_state(scen) for k, e in ests.items()}
+    times = {k: [] for k in ests}
+    names = list(ests)
+    for t in range(min(frames, len(Z))):
+        for k in (names if t % 2 else names[::-1]):
+            t0 = time.perf_counter()
+            states[k], _ = ests[k].step(states[k], Z[t])
+            times[k].append(time.perf_counter() - t0)
+    return {k: np.array(v[3:]) * 1e3 for k, v in times.items()}  # the first frames: no predict, a kernel load
+
+
+def _throughput(cls, case_name, layout_name, n, frames, rounds=4):
+    """ms per scenario-frame of run_streams (lockstep) and of the stream-by-stream loop, each with both
+    kernels; the four variants alternate over ``rounds`` parts of the streams. Also the estimates'
+    largest difference from the numpy loop's (units of each variable's largest magnitude)."""
+    from dsebench.grid_models.dynamics import GridModel
+
+    problem, Z, events = _streams(case_name, layout_name, n, frames, "numba")
+    ests = {k: cls().fit(problem.__class__(**{**problem.__dict__, "grid": GridModel(problem.grid.case, kernel=k)}))
+            for k in ("numba", "numpy")}
+    for e in ests.values():
+        e.run_streams(Z[:2, :3], events[:2])  # compile or load the kernel outside the clock
+    spent = {v: 0.0 for v in ("lockstep numba", "loop numba", "lockstep numpy", "loop numpy")}
+    out = {v: np.empty(Z.shape[:2] + (problem.n_vars,)) for v in spent}
+    for part in np.array_split(np.arange(n), rounds):
+        for v in spent:
+            how, kernel = v.split()
+            t0 = time.perf_counter()
+            if how == "lockstep":
+                out[v][part] = ests[kernel].run_streams(Z[part], [events[i] for i in part]).X
+            else:
+                out[v][part] = np.stack([ests[kernel]._loop(Z[i], events[i])[0] for i in part])
+            spent[v] += time.perf_counter() - t0
+    ref = out["loop numpy"]
+    scale = np.nanmax(np.abs(ref), axis=(0, 1)) + 1e-6
+    diff = max(float(np.nanmax(np.abs(x - ref) / scale)) for x in out.values())
+    return {v: t / (n * frames) * 1e3 for v, t in spent.items()}, diff
+
+
 def main():
     from dsebench.estimators.kalman import EKF, UKF
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="ieee39", help="a built-in case or a case file (default ieee39)")
-    ap.add_argument("--layout", default="A5")
+    ap.add_argument("--layouts", default="A1,A5", help="comma-separated layouts (default A1,A5)")
     ap.add_argument("--profile", action="store_true", help="also print where our filters' step time goes")
-    ap.add_argument("--frames", type=int, default=150)
-    ap.add_argument("--baseline-frames", type=int, default=20)
+    ap.add_argument("--frames", type=int, default=150, help="frames of the latency stream")
+    ap.add_argument("--baseline-frames", type=int, default=10)
+    ap.add_argument("--streams", type=int, default=68, help="scenarios of the throughput batch (0: none)")
+    ap.add_argument("--stream-frames", type=int, default=100)
+    ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args()
-    problem, data, scen = _problem(args.layout, case_name=args.case)
-    Z = data.Z[0]
-    print(f"{args.case}, layout {args.layout} ({len(problem.layout)} PMUs), one CPU core, per 20 ms frame:")
-    rows = []
-    for name, cls in (("EKF", EKF), ("UKF", UKF)):
-        est = cls().fit(problem)
-        ours = _time_steps(est, Z, scen, args.frames)
-        if args.profile:
-            _profile(name, est, Z, scen, min(args.frames, 40))
-        base = (_naive_ekf_times if name == "EKF" else _naive_ukf_times)(est, Z, scen, args.baseline_frames)
-        n = est.q_.size
-        rows.append((name, n, ours, base))
-    for name, n, ours, base in rows:
-        print(f"  {name} (n = {n} states): p50 {np.percentile(ours, 50):6.2f} ms, p99 {np.percentile(ours, 99):6.2f} ms"
-              f"   | straightforward filterpy loop: p50 {np.percentile(base, 50):7.1f} ms, "
-              f"p99 {np.percentile(base, 99):7.1f} ms   -> {np.median(base) / np.median(ours):.0f}x")
-    print("  targets: ieee39 under 5 ms; npcc EKF 10 ms, UKF 20 ms p50 (DSET: 71-198 ms per UKF step), "
-          "inside the 20 ms frame")
+    lines = [f"`python bench/perf/kalman.py --case {args.case} --layouts {args.layouts} --frames {args.frames} "
+             f"--baseline-frames {args.baseline_frames} "
+             f"--streams {args.streams} --stream-frames {args.stream_frames}`, one core of {platform.machine()} "
+             f"({_cpu()}), {time.strftime('%Y-%m-%d')}.", "",
+             "Latency per 20 ms frame of one stream, ms (p50 / p99):", "",
+             "| layout | PMUs | filter | n | kernel (numba) | numpy model | numpy / kernel | filterpy loop |",
+             "|---|---|---|---|---|---|---|---|"]
+    for layout in args.layouts.split(","):
+        for name, cls in (("EKF", EKF), ("UKF", UKF)):
+            ests = {}
+            for kernel in ("numba", "numpy"):
+                problem, data, scen = _problem(layout, case_name=args.case, kernel=kernel)
+                ests[kernel] = cls().fit(problem)
+            res = _interleaved_steps(ests, data.Z[0], scen, args.frames)
+            if args.profile:
+                _profile(f"{name} {layout}", ests["numba"], data.Z[0], scen, min(args.frames, 40))
+            base = (_naive_ekf_times if name == "EKF" else _naive_ukf_times)(ests["numba"], data.Z[0], scen,
+                                                                               args.baseline_frames)
+            k, p = res["numba"], res["numpy"]
+            lines.append(f"| {layout} | {len(problem.layout)} | {name} | {ests['numba'].q_.size} | {np.median(k):.2f} / "
+                         f"{np.percentile(k, 99):.2f} | {np.median(p):.2f} / {np.percentile(p, 99):.2f} | "
+                         f"{np.median(p) / np.median(k):.2f} | {np.median(base):.0f} |")
+            print(lines[-1], flush=True)
+    if args.streams:
+        lines += ["", f"Throughput, {args.streams} scenarios x {args.stream_frames} frames (breakers told, C37.118 "
+                  "PMUs), ms per scenario-frame; the estimates' largest difference from the numpy loop's, in "
+                  "units of each variable's largest magnitude:", "",
+                  "| layout | filter | lockstep, kernel | loop, kernel | lockstep, numpy | loop, numpy (before) | "
+                  "before / lockstep kernel | max difference |", "|---|---|---|---|---|---|---|---|"]
+        for layout in args.layouts.split(","):
+            for name, cls in (("EKF", EKF), ("UKF", UKF)):
+                t, diff = _throughput(cls, args.case, layout, args.streams, args.stream_frames)
+                lines.append(f"| {layout} | {name} | {t['lockstep numba']:.2f} | {t['loop numba']:.2f} | "
+                             f"{t['lockstep numpy']:.2f} | {t['loop numpy']:.2f} | "
+                             f"{t['loop numpy'] / t['lockstep numba']:.2f} | {diff:.1e} |")
+                print(lines[-1], flush=True)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
+
+
+def _cpu():
+    try:
+        with open("/proc/cpuinfo") as fh:
+            return next(line.split(":", 1)[1].strip() for line in fh if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or "unknown CPU"
 
 
 if __name__ == "__main__":
