@@ -646,9 +646,10 @@ class GridModel:
         vs = np.where(np.abs(v) > 1e-9, v, 1e-9)
         return -np.conj((s_i + s_p) / vs)
 
-    def network(self, x, ctx: Context, buses: bool = True):
-        """Bus voltage phasors (B, n_bus) complex p.u. (or the machine terminals only, (B, n_gen))."""
-        e, *_ = self.emf(x, ctx)
+    def network(self, x, ctx: Context, buses: bool = True, emf=None):
+        """Bus voltage phasors (B, n_bus) complex p.u. (or the machine terminals only, (B, n_gen)).
+        ``emf``: :meth:`emf`'s result for these states where the caller has it (from ``derivative``)."""
+        e = self.emf(x, ctx)[0] if emf is None else emf[0]
         if ctx.z_bus is not None:
             v = self._zip_solve(e, ctx)
             return v if buses else v[:, self.gen_bus]

@@ -156,17 +156,20 @@ def _sub_context(ctx, rows):
                                                  "load_p", "v0_abs", "e_cls")})
 
 
-def _bus_angles(model: GridModel, x, z, ctx):
-    """Bus voltages (B, n_bus) and their angles made continuous against the lag z (rad)."""
-    v = model.network(x, ctx)
+def _bus_angles(model: GridModel, x, z, ctx, emf=None):
+    """Bus voltages (B, n_bus) and their angles made continuous against the lag z (rad): the angle
+    nearest z. ``emf``: the model's EMFs of x where the caller has them."""
+    v = model.network(x, ctx, emf=emf)
+    if model.kernel == "numba":  # wrap(angle(V) - z) compiled: one atan2 per bus, no complex exponential
+        return v, z + model.lag_rate(v, z, 1.0)
     return v, z + np.angle(v * np.exp(-1j * z))
 
 
 def _rhs(model: GridModel, y, ctx, tf: float):
     ns = model.n_states
     x, z = y[:, :ns], y[:, ns:]
-    dx = model.derivative(x, ctx)
-    _, theta = _bus_angles(model, x, z, ctx)
+    dx, (_, emf) = model.derivative(x, ctx, return_aux=True)
+    _, theta = _bus_angles(model, x, z, ctx, emf)
     return np.concatenate([dx, (theta - z) / tf], axis=1)
 
 

@@ -29,7 +29,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=680)
     ap.add_argument("--jobs", type=int, default=os.cpu_count())
-    ap.add_argument("--accuracy", type=int, default=24, help="scenarios for the step-accuracy check")
+    ap.add_argument("--accuracy", type=int, default=24, help="scenarios for the step-accuracy check (0: none)")
     args = ap.parse_args()
 
     spec = preset_spec("paper", n_scenarios=args.scenarios)
@@ -45,6 +45,8 @@ def main() -> None:
     print(f"  ANDES reference: ~{ANDES_SECONDS_FOR_680 * scale:.0f} s for {args.scenarios} -> "
           f"{ANDES_SECONDS_FOR_680 * scale / wall:.0f}x faster")
 
+    if not args.accuracy:
+        return
     model = GridModel(load_case(spec.case))
     configs = choose_configurations(model, spec)
     scen = [draw_candidate(model, configs, spec, k)[0] for k in range(args.accuracy)]
