@@ -5,7 +5,7 @@ Why it exists: the model's numpy form evaluates each equation as a whole-array o
 250 us of call overhead; at 300 rows (the UKF's sigma points) 5 us per row of temporaries. Here
 each model's equations are one loop over rows and devices, in the same order of operations as
 the numpy form, so the numbers are the same to rounding (``tests/test_kernel.py`` holds each
-model, and npcc, to 1e-12 relative).
+model, npcc and ZIP loads, to 1e-12 of each quantity's scale).
 
 What is compiled, one function per model:
 
