@@ -46,6 +46,17 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
+def _model_kernel() -> str:
+    """The form of the grid model's arithmetic a run uses by default (``DSEBENCH_KERNEL``)."""
+    from dsebench.grid_models.dynamics import check_kernel
+    from dsebench.grid_models.errors import DsebenchError
+
+    try:
+        return check_kernel(None)
+    except DsebenchError:
+        return "invalid"
+
+
 @functools.lru_cache(maxsize=1)
 def environment() -> dict:
     versions = {}
@@ -72,6 +83,8 @@ def environment() -> dict:
     return {"commit": commit or "unknown", "dirty": bool(dirty) if dirty is not None else None,
             "python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu(),
             "cpu_count": os.cpu_count(), "torch_threads": threads, "gpu": gpu or "none",
+            # the grid model's arithmetic (grid_models/kernel.py): its two forms agree to rounding only
+            "model_kernel": _model_kernel(),
             **{f"version_{k}": v for k, v in versions.items()}}
 
 
@@ -117,4 +130,7 @@ def code_version() -> str:
         pkg = version("dsebench")
     except PackageNotFoundError:
         pkg = "unknown"
-    return f"{pkg}+src.{source_hash()[:16]}"
+    # a run with the model's numpy form (DSEBENCH_KERNEL=numpy) differs from the compiled kernel's at the
+    # rounding level: its cells are not the default run's, so neither reuses the other's
+    kernel = _model_kernel()
+    return f"{pkg}+src.{source_hash()[:16]}" + ("" if kernel == "numba" else f".{kernel}-model")

@@ -596,7 +596,7 @@ def _footer(df, command, rebuilt_by) -> list[str]:
     return ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
             f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
             f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
-            f", filterpy {env.get('version_filterpy', '?')}."
+            f", filterpy {env.get('version_filterpy', '?')}, model kernel {env.get('model_kernel', 'numpy')}."
             + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
             f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
                                          if rebuilt_by else ""), ""]

@@ -250,9 +250,9 @@ class IEEET1(Controller):
     def compiled(self, x, dx, vref, vabs, xad=None):
         c = self.state_cols
         return _kernel.compiled().ieeet1(
-            x, dx, vref, vabs, self.owners, c("vr"), c("efd"), c("xf"), c("vm", self.tr), c("ll", self.ll), self.TR,
-            self.KA, self.TA, self.VRMIN, self.VRMAX, self.KE, self.TE, self.KF, self.TF, self.TB, self.TC,
-            self._has_sat, self.sat_a, self.sat_b)
+            x, dx, np.ascontiguousarray(vref), vabs, self.owners, c("vr"), c("efd"), c("xf"), c("vm", self.tr),
+            c("ll", self.ll), self.TR, self.KA, self.TA, self.VRMIN, self.VRMAX, self.KE, self.TE, self.KF, self.TF,
+            self.TB, self.TC, self._has_sat, self.sat_a, self.sat_b)
 
     def limited(self):
         return [("vr", self.VRMIN, self.VRMAX)]
@@ -324,8 +324,8 @@ class SEXS(Controller):
 
     def compiled(self, x, dx, vref, vabs, xad=None):
         c = self.state_cols
-        return _kernel.compiled().sexs(x, dx, vref, vabs, self.owners, c("sexs_ll"), c("sexs_efd"), self.TATB,
-                                       self.TB, self.K, self.TE, self.EMIN, self.EMAX)
+        return _kernel.compiled().sexs(x, dx, np.ascontiguousarray(vref), vabs, self.owners, c("sexs_ll"),
+                                       c("sexs_efd"), self.TATB, self.TB, self.K, self.TE, self.EMIN, self.EMAX)
 
     def limited(self):
         return [("sexs_efd", self.EMIN, self.EMAX)]
@@ -417,9 +417,9 @@ class EXST1(Controller):
     def compiled(self, x, dx, vref, vabs, xad=None):
         c = self.state_cols
         return _kernel.compiled().exst1(
-            x, dx, vref, vabs, self.owners, _by_device(xad), c("st1_vm", self.tr), c("st1_ll", self.ll),
-            c("st1_va"), c("st1_xf"), xad is not None, self.TR, self.VIMAX, self.VIMIN, self.TC, self.TB, self.KA,
-            self.TA, self.VRMAX, self.VRMIN, self.KC, self.KF, self.TF)
+            x, dx, np.ascontiguousarray(vref), vabs, self.owners, _by_device(xad), c("st1_vm", self.tr),
+            c("st1_ll", self.ll), c("st1_va"), c("st1_xf"), xad is not None, self.TR, self.VIMAX, self.VIMIN, self.TC,
+            self.TB, self.KA, self.TA, self.VRMAX, self.VRMIN, self.KC, self.KF, self.TF)
 
     def limited(self):
         return []  # no non-windup state: the limit acts on the output
@@ -561,10 +561,10 @@ class ESST3A(Controller):
             vt_c = vabs[:, self.owners].astype(complex)
             it_c = np.zeros_like(vt_c)
         return _kernel.compiled().esst3a(
-            x, dx, vref, vabs, self.owners, _by_device(xad), np.ascontiguousarray(vt_c), np.ascontiguousarray(it_c),
-            c("st3_vc", self.tr), c("st3_ll", self.ll), c("st3_vr", self.ta), c("st3_vm"), xad is not None, self.TR,
-            self.VIMAX, self.VIMIN, self.KM, self.TC, self.TB, self.KA, self.TA, self.VRMAX, self.VRMIN, self.KG,
-            self.VBMAX, self.KC, self.VGMAX, self.TM, self.VMMAX, self.VMMIN, self.kp_c, self.ki_c)
+            x, dx, np.ascontiguousarray(vref), vabs, self.owners, _by_device(xad), np.ascontiguousarray(vt_c),
+            np.ascontiguousarray(it_c), c("st3_vc", self.tr), c("st3_ll", self.ll), c("st3_vr", self.ta), c("st3_vm"),
+            xad is not None, self.TR, self.VIMAX, self.VIMIN, self.KM, self.TC, self.TB, self.KA, self.TA, self.VRMAX,
+            self.VRMIN, self.KG, self.VBMAX, self.KC, self.VGMAX, self.TM, self.VMMAX, self.VMMIN, self.kp_c, self.ki_c)
 
     def limited(self):
         return [("st3_vr", self.VRMIN[self.ta], self.VRMAX[self.ta]), ("st3_vm", self.VMMIN, self.VMMAX)]
@@ -620,8 +620,8 @@ class TGOV1(Controller):
 
     def compiled(self, x, dx, p0, i_omega):
         c = self.state_cols
-        return _kernel.compiled().tgov1(x, dx, p0, i_omega, self.owners, c("p1"), c("x2"), self.R, self.T1,
-                                        self.VMAX, self.VMIN, self.T2, self.T3, self.Dt)
+        return _kernel.compiled().tgov1(x, dx, np.ascontiguousarray(p0), i_omega, self.owners, c("p1"), c("x2"),
+                                        self.R, self.T1, self.VMAX, self.VMIN, self.T2, self.T3, self.Dt)
 
     def limited(self):
         return [("p1", self.VMIN, self.VMAX)]
@@ -728,9 +728,10 @@ class IEEEG1(Controller):
     def compiled(self, x, dx, p0, i_omega):
         c = self.state_cols
         stages = np.stack([c(f"g1_x{4 + s}", self.stage[s]) for s in range(4)])
-        return _kernel.compiled().ieeeg1(x, dx, p0, i_omega, self.owners, c("g1_ll", self.lag), c("g1_gv"), stages,
-                                         self.K, self.T1, self.T2, self.T3, self.UO, self.UC, self.PMAX, self.PMIN,
-                                         np.ascontiguousarray(self.t_stage), np.ascontiguousarray(self.k_hp))
+        return _kernel.compiled().ieeeg1(x, dx, np.ascontiguousarray(p0), i_omega, self.owners, c("g1_ll", self.lag),
+                                         c("g1_gv"), stages, self.K, self.T1, self.T2, self.T3, self.UO, self.UC,
+                                         self.PMAX, self.PMIN, np.ascontiguousarray(self.t_stage),
+                                         np.ascontiguousarray(self.k_hp))
 
     def limited(self):
         return [("g1_gv", self.PMIN, self.PMAX)]

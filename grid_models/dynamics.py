@@ -608,8 +608,9 @@ class GridModel:
             e_cls = ctx.e_cls if ctx is not None else t["no_cls"]
             if not self._fld_all and ctx is None:
                 raise DsebenchError("the EMF of a classical machine (GENCLS) needs the operating context")
-            return _kernel.compiled().emf(x, t["i_delta"], self.fld, t["i_psifd"], t["i_psi1d"], t["i_psi1q"],
-                                          t["i_psi2q"], self.gd1, self.gq1, self.cls, e_cls)
+            return _kernel.compiled().emf(np.ascontiguousarray(x), t["i_delta"], self.fld, t["i_psifd"], t["i_psi1d"],
+                                          t["i_psi1q"], t["i_psi2q"], self.gd1, self.gq1, self.cls,
+                                          np.ascontiguousarray(e_cls))
         i = self.sl
         delta = x[:, i["delta"]]
         psi_dpp = self.gd1 * x[:, i["psifd"]] + (1 - self.gd1) * x[:, i["psi1d"]]
@@ -674,13 +675,15 @@ class GridModel:
         (B, n_states) array (or view) to write dx/dt into, as the Kalman filters' augmented state does.
         """
         i = self.sl
+        compiled = self.kernel == "numba"
+        if compiled:  # the kernel's functions take C-ordered arrays: one compiled form each (see kernel.py)
+            x = np.ascontiguousarray(x)
         emf = self.emf(x, ctx)
         e, psi_dpp, psi_qpp, rot = emf
         if ctx.z_bus is None:
             vt = _apply(ctx.m_gen, e)
         else:
             vt = self._zip_solve(e, ctx)[:, self.gen_bus]
-        compiled = self.kernel == "numba"
         if compiled:
             i_m, id_, iq, te, vabs = _kernel.compiled().currents(e, vt, rot, self._inv_jxpp, psi_dpp, psi_qpp)
         else:
@@ -691,7 +694,7 @@ class GridModel:
             vabs = np.abs(vt)
 
         omega = x[:, i["omega"]]
-        dx = np.empty_like(x) if out is None else out
+        dx = np.empty_like(x) if out is None or (compiled and not out.flags.c_contiguous) else out
         r = self._f  # the field machines' currents and field voltages (all of them: a view)
         fc = self._kernel_field_current(x, id_[:, r], psi_dpp[:, r], psi_qpp[:, r]) if compiled else None
         efd = self._exciter_outputs(x, dx, ctx, vt, vabs, i_m, id_, psi_dpp, psi_qpp, None if fc is None else fc[0])
@@ -702,6 +705,9 @@ class GridModel:
             self._field_derivative(x, dx, id_[:, r], iq[:, r], efd[..., r], psi_dpp[:, r], psi_qpp[:, r])
         dx[:, i["delta"]] = self.omega_b * (omega - 1.0)
         dx[:, i["omega"]] = (pm / omega - te - self.D * (omega - 1.0)) / (2.0 * self.H)
+        if out is not None and dx is not out:  # the kernel wrote a C-ordered copy of a view
+            out[...] = dx
+            dx = out
         if return_aux:
             return dx, (vt, emf)
         return dx
@@ -885,7 +891,7 @@ class GridModel:
         constant tf (s): (theta - z)/tf with theta - z the angle difference wrapped to +-pi, the angle
         nearest z (a PMU's frequency filter, as the Kalman filters model it)."""
         if self.kernel == "numba":
-            return _kernel.compiled().lag_rate(v, z, tf)
+            return _kernel.compiled().lag_rate(np.ascontiguousarray(v), np.ascontiguousarray(z), float(tf))
         a = np.angle(v) - z
         return (a - (2 * np.pi) * np.round(a / (2 * np.pi))) / tf
 

@@ -20,6 +20,11 @@ the model's Python orchestration (which controller writes which machine's Efd) i
 the compiled and numpy forms share every line but the arithmetic. Per row, the vectors of a
 context (vref, p0, E'cls) are read from row b when they have one row per batch row, else row 0.
 
+The functions are given C-ordered arrays only (the model copies a view of the state once per call,
+and writes a C-ordered derivative back into a caller's view): numba compiles one form of each
+function per array layout it meets, and one form each keeps a fresh checkout's first compilation to
+about 10 s.
+
 numba is imported and the functions compiled (or loaded from numba's on-disk cache) on first use,
 so that importing the grid models does not pay for it; ``DSEBENCH_KERNEL=numpy`` (or
 ``GridModel(case, kernel="numpy")``) keeps the numpy form, whose ieee39 trajectories are bit for bit

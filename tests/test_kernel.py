@@ -71,6 +71,7 @@ def test_the_compiled_kernel_equals_the_numpy_model(name, request):
 
 def test_the_kernel_is_chosen_by_argument_or_environment(monkeypatch):
     case = load_case("ieee39")
+    monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
     assert GridModel(case).kernel == "numba"
     monkeypatch.setenv("DSEBENCH_KERNEL", "numpy")
     assert GridModel(case).kernel == "numpy" and GridModel(case, kernel="numba").kernel == "numba"
@@ -79,3 +80,23 @@ def test_the_kernel_is_chosen_by_argument_or_environment(monkeypatch):
         GridModel(case)
     with pytest.raises(DsebenchError, match="kernel = 'c'"):
         GridModel(case, kernel="c")
+
+
+def test_results_name_the_kernel_and_keep_the_numpy_forms_cells_apart(monkeypatch):
+    from dsebench.bench import environment
+
+    def fresh():
+        environment.code_version.cache_clear()
+        environment.environment.cache_clear()
+        return environment.environment()["model_kernel"], environment.code_version()
+
+    monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
+    try:
+        kernel, version = fresh()
+        assert kernel == "numba" and not version.endswith("-model")
+        monkeypatch.setenv("DSEBENCH_KERNEL", "numpy")
+        kernel, other = fresh()
+        assert kernel == "numpy" and other == version + ".numpy-model"
+    finally:
+        monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
+        fresh()

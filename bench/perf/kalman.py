@@ -4,6 +4,8 @@ stream, and throughput per scenario-frame of a cell's streams in lockstep.
     python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layouts A1,A5] [--frames 150]
                                 [--streams 68] [--stream-frames 100] [--profile] [--markdown FILE]
 
+(defaults on a case other than ieee39: layouts A8,A5,A4,A1, 16 streams of 50 frames)
+
 Latency: p50/p99 per PMU frame (20 ms) of one stream stepped frame by frame (a line fault at 1 s
 cleared at 1.1 s by opening the line, told), with the model's compiled kernel (numba, the default)
 and with its numpy form (the model before the kernel), the two alternating frame by frame (this
@@ -207,14 +209,19 @@ def main():
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="ieee39", help="a built-in case or a case file (default ieee39)")
-    ap.add_argument("--layouts", default="A1,A5", help="comma-separated layouts (default A1,A5)")
+    ap.add_argument("--layouts", default=None, help="comma-separated layouts (default ieee39 A1,A5; npcc A8,A5,A4,A1)")
     ap.add_argument("--profile", action="store_true", help="also print where our filters' step time goes")
     ap.add_argument("--frames", type=int, default=150, help="frames of the latency stream")
     ap.add_argument("--baseline-frames", type=int, default=10)
-    ap.add_argument("--streams", type=int, default=68, help="scenarios of the throughput batch (0: none)")
-    ap.add_argument("--stream-frames", type=int, default=100)
+    ap.add_argument("--streams", type=int, default=None,
+                    help="scenarios of the throughput batch (0: none; default 68 on ieee39, 16 on a larger case)")
+    ap.add_argument("--stream-frames", type=int, default=None, help="their frames (default 100; 50 on a larger case)")
     ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args()
+    small = args.case == "ieee39"  # the committed runs' sizes: a larger case costs 3-10x per frame
+    args.layouts = args.layouts or ("A1,A5" if small else "A8,A5,A4,A1")
+    args.streams = args.streams if args.streams is not None else (68 if small else 16)
+    args.stream_frames = args.stream_frames or (100 if small else 50)
     lines = [f"`python bench/perf/kalman.py --case {args.case} --layouts {args.layouts} --frames {args.frames} "
              f"--baseline-frames {args.baseline_frames} "
              f"--streams {args.streams} --stream-frames {args.stream_frames}`, one core of {platform.machine()} "
