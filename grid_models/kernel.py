@@ -23,7 +23,7 @@ context (vref, p0, E'cls) are read from row b when they have one row per batch r
 The functions are given C-ordered arrays only (the model copies a view of the state once per call,
 and writes a C-ordered derivative back into a caller's view): numba compiles one form of each
 function per array layout it meets, and one form each keeps a fresh checkout's first compilation to
-about 10 s.
+about 16 s (22 s with a form per layout, measured on test_kernel).
 
 numba is imported and the functions compiled (or loaded from numba's on-disk cache) on first use,
 so that importing the grid models does not pay for it; ``DSEBENCH_KERNEL=numpy`` (or
