@@ -15,7 +15,7 @@ import copy
 
 import numpy as np
 
-from dsebench.grid_models.dynamics import GridModel, Topology
+from dsebench.grid_models.dynamics import GridModel, Topology, apply_map
 
 from .events import as_event_info
 
@@ -123,8 +123,7 @@ class GridProcess:
         m_pmu = self.m_pmu[id(ctx)]
         if m_pmu.ndim == 2:
             return e @ m_pmu
-        g = m_pmu.shape[0]  # a grouped context (:meth:`grouped`): one map per group of rows
-        return np.matmul(e.reshape(g, e.shape[0] // g, -1), m_pmu).reshape(e.shape[0], -1)
+        return apply_map(m_pmu, e)  # a grouped context (:meth:`grouped`): one map per group of rows
 
     def grouped(self, procs, ctxs, rows: int):
         """(process, context) that evaluate ``rows`` consecutive batch rows per group g in
@@ -133,7 +132,8 @@ class GridProcess:
         to rounding. :mod:`dsebench.estimators.lockstep` advances streams with it."""
         gctx = self.m.grouped_context(ctxs, rows)
         batch = copy.copy(self)
-        batch.m_pmu = {id(gctx): np.stack([p.m_pmu[id(c)] for p, c in zip(procs, ctxs)])}
+        # the model's (G, rows, cols) form of the maps: each process keeps its own transposed, (n_gen, k)
+        batch.m_pmu = {id(gctx): np.stack([p.m_pmu[id(c)] for p, c in zip(procs, ctxs)]).transpose(0, 2, 1)}
         return batch, gctx
 
     def rhs(self, y, ctx):

@@ -106,14 +106,13 @@ class Controller:
     def state_cols(self, name: str, have=None) -> np.ndarray:
         """The state index of block ``name`` for each device (-1 where a device has no such state), as
         the compiled kernel reads it; ``have``: the devices with the state (default all)."""
-        key = ("cols", name)
         cache = self.__dict__.setdefault("_kernel_cols", {})
-        if key not in cache:
+        if name not in cache:  # a block's devices are fixed (blocks()), so its name is the key
             s = self.sl[name]
             cols = np.full(self.n, -1, dtype=np.int64)
             cols[np.arange(self.n) if have is None else have] = np.arange(s.start, s.stop)
-            cache[key] = cols
-        return cache[key]
+            cache[name] = cols
+        return cache[name]
 
     def clamp(self, x):
         """Hold the non-windup states inside their limits (in place)."""

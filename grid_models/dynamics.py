@@ -654,13 +654,13 @@ class GridModel:
         if ctx.z_bus is not None:
             v = self._zip_solve(e, ctx)
             return v if buses else v[:, self.gen_bus]
-        return _apply(ctx.m_bus if buses else ctx.m_gen, e)
+        return apply_map(ctx.m_bus if buses else ctx.m_gen, e)
 
     def _zip_solve(self, e, ctx, tol: float = 1e-11, max_sweeps: int = 60):
         """Bus voltages with ZIP loads: V = M E'' + Z I_zip(V), fixed-point sweeps to ``tol`` p.u."""
-        v_lin = v = _apply(ctx.m_bus, e)
+        v_lin = v = apply_map(ctx.m_bus, e)
         for _ in range(max_sweeps):
-            v_new = v_lin + _apply(ctx.z_bus, self._zip_current(v, ctx))
+            v_new = v_lin + apply_map(ctx.z_bus, self._zip_current(v, ctx))
             done = np.max(np.abs(v_new - v)) < tol
             v = v_new
             if done:
@@ -681,7 +681,7 @@ class GridModel:
         emf = self.emf(x, ctx)
         e, psi_dpp, psi_qpp, rot = emf
         if ctx.z_bus is None:
-            vt = _apply(ctx.m_gen, e)
+            vt = apply_map(ctx.m_gen, e)
         else:
             vt = self._zip_solve(e, ctx)[:, self.gen_bus]
         if compiled:
@@ -861,7 +861,7 @@ class GridModel:
             d_psi_dpp, d_psi_qpp = full_d, full_q
         de = rot * (-d_psi_qpp + 1j * d_psi_dpp) + 1j * dx[:, i["delta"]] * e
         if ctx.m_bus.shape[0] == 1 or ctx.m_bus.shape[0] != x.shape[0]:  # one map, or one per group of rows
-            v, dv = _apply(ctx.m_bus, e), _apply(ctx.m_bus, de)
+            v, dv = apply_map(ctx.m_bus, e), apply_map(ctx.m_bus, de)
         else:  # one batched product for both
             both = np.matmul(ctx.m_bus, np.stack([e, de], axis=-1))
             v, dv = both[..., 0], both[..., 1]
@@ -917,7 +917,7 @@ def _scatter(acc, out, c, held, batch):
     return acc
 
 
-def _apply(m, e):
+def apply_map(m, e):
     """Batched complex matrix-vector product: m (B|1, r, c) times e (B, c) -> (B, r); or m (G, r, c)
     with B = G P, each run of P consecutive rows of e taking its group's matrix."""
     if m.shape[0] == 1:

@@ -32,6 +32,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 
@@ -183,7 +184,7 @@ def _throughput(cls, case_name, layout_name, n, frames, rounds=4):
     from dsebench.grid_models.dynamics import GridModel
 
     problem, Z, events = _streams(case_name, layout_name, n, frames, "numba")
-    ests = {k: cls().fit(problem.__class__(**{**problem.__dict__, "grid": GridModel(problem.grid.case, kernel=k)}))
+    ests = {k: cls().fit(dataclasses.replace(problem, grid=GridModel(problem.grid.case, kernel=k)))
             for k in ("numba", "numpy")}
     for e in ests.values():
         e.run_streams(Z[:2, :3], events[:2])  # compile or load the kernel outside the clock
