@@ -61,6 +61,7 @@ class GridProcess:
         self.op = model.operating_point(events.outages if events is not None else ())
         segs = events.segments() if events is not None else [(0.0, Topology())]
         self.seg_t = np.array([t for t, _ in segs])
+        self.topologies = [topo for _, topo in segs]
         self.ctx = [model.context([(self.op, topo)]) for _, topo in segs]
         self.cols = np.array([model.bus_pos[int(b)] for b in layout])
         # the rows of the network map at the PMU buses, per topology: V_pmu = E'' @ m_pmu.T
@@ -110,7 +111,11 @@ class GridProcess:
 
     def ctx_before(self, t):
         """Topology of the interval that ends at t (left limit: a sample at an event time is pre-event)."""
-        return self.ctx[max(int(np.searchsorted(self.seg_t, t - EPS_T) - 1), 0)]
+        return self.ctx[self.segment_before(t)]
+
+    def segment_before(self, t) -> int:
+        """Index (into ``topologies`` and ``ctx``) of the interval that ends at t (see :meth:`ctx_before`)."""
+        return max(int(np.searchsorted(self.seg_t, t - EPS_T) - 1), 0)
 
     def y0(self):
         v0 = self.op.v0

@@ -134,13 +134,18 @@ class _KalmanBase(Estimator):
         self.disturbance_handling = disturbance_handling
 
     def _rules(self):
+        return self._model_rules() + [
+            ("disturbance_handling", isinstance(self.disturbance_handling, (bool, np.bool_)), "true or false"),
+        ]
+
+    def _model_rules(self):
+        """The rules of the hyperparameters of the filter's model and noise, which every subclass has."""
         return [
             ("model_error", in_range(self.model_error, 0, 1, high_open=True), "a number in [0, 1)"),
             ("model_seed", in_range(self.model_seed, 0, integer=True), "an integer >= 0"),
             ("substeps", in_range(self.substeps, 1, integer=True), "an integer >= 1"),
             ("q_scale", in_range(self.q_scale, 0, low_open=True), "a number > 0"),
             ("pmu_tf", in_range(self.pmu_tf, 0, low_open=True), "a time constant > 0 [s]"),
-            ("disturbance_handling", isinstance(self.disturbance_handling, (bool, np.bool_)), "true or false"),
         ]
 
     def check_params(self):
@@ -389,10 +394,15 @@ class _KalmanBase(Estimator):
 
     def _outputs(self, st, proc, t):
         """The full 177-variable estimate from the filter state (angles continuous, f as PMUs form it)."""
+        v = (yield (proc, "network", st["y"][None, : proc.nx], t))[0]
+        return self._outputs_at(st, proc, v)
+
+    def _outputs_at(self, st, proc, v):
+        """:meth:`_outputs` with the bus voltages ``v`` (n_bus,) complex given (an estimator whose
+        state holds them)."""
         m = self.filter_model_
         y = st["y"]
         x = y[: proc.nx]
-        v = (yield (proc, "network", x[None], t))[0]
         ang = np.angle(v)
         prev = st["theta_out"]
         theta = ang if prev is None else prev + np.angle(np.exp(1j * (ang - prev)))

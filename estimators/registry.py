@@ -34,6 +34,7 @@ BUILTINS = {
     "ensemble": "dsebench.estimators.ensemble:Ensemble",
     "ekf": "dsebench.estimators.kalman:EKF",
     "ukf": "dsebench.estimators.kalman:UKF",
+    "dae": "dsebench.estimators.dae:DAE",
     "mean": "dsebench.estimators.baselines:Mean",
     "linear": "dsebench.estimators.baselines:Linear",
     "tuned": "dsebench.estimators.tuned:Tuned",

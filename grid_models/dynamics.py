@@ -411,6 +411,51 @@ class GridModel:
         key = (op.outages, topology)
         if key in self._net_cache:
             return self._net_cache[key]
+        y = self._augmented_admittance(op, topology)
+        n = self.n_bus
+        z = np.linalg.inv(y)[:n, :n] if y.shape[0] == n else _kron_last(y)
+        m_bus = z[:, self.gen_bus] / (1j * self.xpp_sys)[None, :]
+        sol = NetworkSolution(topology, m_bus, m_bus[self.gen_bus], z)
+        self._net_cache[key] = sol
+        return sol
+
+    def admittance(self, op: OperatingPoint, topology: Topology):
+        """The bus admittance matrix (n_bus, n_bus) of the current balance the EMFs drive, sparse
+        (``scipy.sparse`` CSR, complex p.u. on the system base): the branches in service, the
+        constant-impedance loads, each machine's 1/jX''d at its bus and the fault's admittance (a
+        line fault's own node eliminated). ``Y V = I_N(E'')`` plus the ZIP loads' currents
+        (:meth:`norton_current`, :meth:`load_current`) is the network equation whose solution
+        :meth:`network` gives; an estimator that keeps the bus voltages as states weighs it."""
+        import scipy.sparse
+
+        key = ("Y", op.outages, topology)
+        if key not in self._net_cache:
+            y = self._augmented_admittance(op, topology)
+            if y.shape[0] > self.n_bus:  # Kron-eliminate the fault node (no injection there)
+                n = self.n_bus
+                y = y[:n, :n] - np.outer(y[:n, n], y[n, :n]) / y[n, n]
+            y = scipy.sparse.csr_matrix(y)
+            y.eliminate_zeros()
+            self._net_cache[key] = y
+        return self._net_cache[key]
+
+    def norton_current(self, e):
+        """The machines' Norton currents E''/jX''d (B, n_bus) complex, summed at their buses, from
+        subtransient EMFs ``e`` (B, n_gen) in the network frame (:meth:`emf`)."""
+        out = np.zeros((e.shape[0], self.n_bus), complex)
+        np.add.at(out, (slice(None), self.gen_bus), e / (1j * self.xpp_sys))
+        return out
+
+    def load_current(self, v, ctx: Context):
+        """The ZIP loads' extra current injections (B, n_bus) at bus voltages ``v`` (B, n_bus); zero
+        for constant-impedance loads (they are in :meth:`admittance`)."""
+        if self._linear_loads:
+            return np.zeros_like(v)
+        return self._zip_current(v, ctx)
+
+    def _augmented_admittance(self, op: OperatingPoint, topology: Topology):
+        """Dense Y of the buses with loads and machine admittances, and the fault: (n_bus, n_bus), or
+        (n_bus + 1) square with a line fault's node last."""
         outages = self.check_outages(topology.outages) | op.outages
         fault = topology.fault
         if fault is not None and fault.branch is not None:
@@ -448,11 +493,7 @@ class GridModel:
                 big[t, t] += complex(br.shunt_to_pu)
                 big[n, n] += 1.0 / complex(fault.z_pu)
                 y = big
-        z = np.linalg.inv(y)[:n, :n] if y.shape[0] == n else _kron_last(y)
-        m_bus = z[:, self.gen_bus] / (1j * self.xpp_sys)[None, :]
-        sol = NetworkSolution(topology, m_bus, m_bus[self.gen_bus], z)
-        self._net_cache[key] = sol
-        return sol
+        return y
 
     # ---- initialisation --------------------------------------------------------------------
     def operating_point(self, outages=()) -> OperatingPoint:

@@ -447,13 +447,14 @@ def _every_model_case():
     return dataclasses.replace(case, generators=gens, dynamics=[r for r in dyn if r is not None])
 
 
-@pytest.mark.parametrize("cls_name", ["EKF", "UKF"])
+@pytest.mark.parametrize("cls_name", ["EKF", "UKF", "DAE"])
 def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
     """39 PMUs, the exact model, the fault told: the filters see the new models' states as well as
     IEEET1's and TGOV1's (l2,rel of the whole state, as the ieee39 test asks)."""
     from dsebench.bench.metrics import summary
     from dsebench.estimators.base import Problem
     from dsebench.estimators.events import EventInfo
+    from dsebench.estimators.dae import DAE
     from dsebench.estimators.kalman import EKF, UKF
     from dsebench.grid_models.pmu import PMUModel, channel_names, measure
 
@@ -467,7 +468,7 @@ def test_kalman_filters_track_a_fault_on_a_case_with_every_model(cls_name):
     Z, _ = measure(res.full_state(), names, layout, PMUModel(alpha=0.01), seed=1)
     problem = Problem(layout, tuple(channel_names(layout)), tuple(names), tuple(v["unit"] for v in vt), 0.02,
                       noise_alpha=0.01, grid=model)
-    est = {"EKF": EKF, "UKF": UKF}[cls_name]().fit(problem)
+    est = {"EKF": EKF, "UKF": UKF, "DAE": DAE}[cls_name]().fit(problem)
     run = est.run_streams(Z[:1], [EventInfo.from_scenario(FAULT, "oracle")])
     s = summary(res.full_state()[:1], run.X, names, [v["kind"] for v in vt])
     assert s["coverage"] == 1.0 and run.failures == [[]]

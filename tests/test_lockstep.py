@@ -8,6 +8,7 @@ from dsebench.estimators.base import Problem, check_streams
 from dsebench.estimators.baselines import Mean
 from dsebench.estimators.events import EventInfo
 from dsebench.estimators.grid_process import GridProcess
+from dsebench.estimators.dae import DAE
 from dsebench.estimators.kalman import EKF, UKF
 from dsebench.estimators.kalman_core import BatchUKF, make_points
 from dsebench.estimators.lockstep import ProcessBatch
@@ -93,7 +94,7 @@ def test_a_failing_call_reaches_only_its_own_stream(streams):
     np.testing.assert_allclose(out[0][0], procs[0].measure(ys[0], 0.1), rtol=1e-12)
 
 
-@pytest.mark.parametrize("cls", [EKF, UKF], ids=["EKF", "UKF"])
+@pytest.mark.parametrize("cls", [EKF, UKF, DAE], ids=["EKF", "UKF", "DAE"])
 def test_run_streams_in_lockstep_equals_the_step_loop(streams, cls):
     """All streams of a cell advance together; each equals its own step loop to rounding, with its
     events (told breakers or the fault), a lost frame, and one stream that no state explains."""

@@ -1,0 +1,462 @@
+"""``dae``: a robust iterated Kalman filter on the grid's differential-algebraic model, with every bus
+voltage in its state (``docs/kalman.md``, "The DAE estimator").
+
+State of a frame, s = (y, u) with N = n + 2 n_bus entries:
+
+- y (n): every dynamic state of the filter's model and one PMU-lag state per PMU bus, the EKF's
+  (:class:`dsebench.estimators.grid_process.GridProcess`), carried from frame to frame with its
+  covariance P;
+- u (2 n_bus): the bus voltages in rectangular coordinates, [Re V (n_bus), Im V (n_bus)] p.u.,
+  re-predicted at each frame from the model's network (the algebraic part of the DAE) with a wide
+  spread ``v_prior`` and no correlation with y: what ties them to the machines is the network's
+  current balance below, weighed like a measurement.
+
+Each frame k:
+
+1. **predict** y as the EKF does (RK4 sub-steps of the model, the network solved inside, through
+   the topologies the estimator is told of; F its linearisation): y^- , P^- = F P F' + Q; and
+   u^- = the network's bus voltages at y^-, covariance ``v_prior``^2 I;
+2. **update** by Gauss-Newton on the stacked residuals (an iterated EKF, ``iterations`` steps):
+
+   - the PMU rows: |V_b|, theta_b (deg, the angle nearest the lag state) and
+     f_b = 1 + (theta_b - z_b)/(omega_b Tf) of each usable channel, functions of u_b and z_b only,
+     noise R (the EKF's rule);
+   - the current balance of every bus, Y V - I_N(E''(x)) - I_zip(V) = 0 (Y from
+     :meth:`dsebench.grid_models.dynamics.GridModel.admittance`, rebuilt for each topology told, I_N the
+     machines' Norton currents, I_zip the ZIP loads' currents), two real rows per bus with noise
+     sigma_g,b = ``q_g`` times the bus's current scale (sum_j |Y_bj| |V0_j| at the operating point):
+     model mismatch, not near zero;
+   - **Huber weights** (iteratively reweighted): a bus whose balance residual rho_b = |g_b| /
+     (sqrt 2 sigma_g,b) exceeds ``huber_c`` has its rows' variance divided by w_b = huber_c / rho_b.
+     A faulted bus the estimator is not told of, or a wrong load, then becomes an unknown injection
+     by itself; no rule looks at the truth;
+
+   each step s_{i+1} = s^- + P^- J' S^-1 (r_i + J (s_i - s^-)), J the sparse Jacobian of the rows at
+   s_i (``scipy.sparse``), S = J P^- J' + W factored by Cholesky, never inverted; then
+   P = P^- - P^- J' S^-1 J P^- at the last step, of which y's block goes on.
+3. when a bus's weight ended below ``INJECTION_W`` (an injection the model does not have: a fault
+   on), the next frame's prediction takes the EKF's disturbed process noise (10 Q, and each rotor
+   speed at least dt / 2H): the machines' prediction does not see that injection.
+
+Jacobians: the PMU rows and Y are analytic; E'' is linear in the fluxes (their columns are exact
+unit differences, all machines at once) and dE''/d delta = j E''; the ZIP currents by forward
+differences of each bus's own voltage (two batched calls). ``tests/test_dae.py`` checks J against
+central differences of the residual function.
+
+What it is told: the ``EventInfo`` of the cell, the same as every estimator, and the design model
+(perturbed further by ``model_error`` as the EKF's). Its observability verdict is the EKF's
+(:mod:`dsebench.estimators.observability`), a fact about the layout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from dsebench.grid_models.dynamics import Topology
+
+from .base import check_rules, in_range
+from .events import as_event_info
+from .grid_process import GridProcess, _wrap_deg, _wrap_rad
+from .kalman import DIST_FACTOR, DIST_MAX_FRAMES, DIST_P, PLAUSIBLE, REANCHOR, _chi2_point, _KalmanBase
+from .kalman_core import CovarianceError, cho_nis, repair_covariance
+
+#: a bus whose final Huber weight is below this carries an injection the model does not have
+INJECTION_W = 0.2
+#: the least standard deviation per frame of a flux state while an injection is on (p.u.)
+FLUX_STEP = 0.1
+#: the same for the PMU lag states (rad): their prediction follows the model's bus angles, which the
+#: injection moves by up to tens of degrees; the PMUs' theta and f then set them
+LAG_STEP = 0.2
+#: the Gauss-Newton iteration stops early once no state moves by more than this (p.u. or rad)
+STEP_TOL = 1e-10
+#: the EMF states, in the order of the EMF Jacobian's batched rows
+EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
+
+
+class DAE(_KalmanBase):
+    """Robust iterated EKF on the DAE model, the bus voltages as states (see the module docstring).
+
+    Hyperparameters: those of :class:`dsebench.estimators.kalman.EKF` but ``disturbance_handling``
+    (``model_error``, ``model_seed``, ``substeps``, ``q_scale``, ``pmu_tf``), plus ``q_g`` (the
+    current balance's noise, a fraction of each bus's current scale), ``huber_c`` (the robust
+    constant, in standard deviations), ``iterations`` (Gauss-Newton steps per frame) and
+    ``v_prior`` (the spread of the bus voltages' prediction, p.u.).
+    """
+
+    name = "dae"
+
+    def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
+                 huber_c=1.345, iterations=4, v_prior=10.0):
+        # not the EKF's disturbance_handling: the robust weights replace those rules
+        self.model_error = model_error
+        self.model_seed = model_seed
+        self.substeps = substeps
+        self.q_scale = q_scale
+        self.pmu_tf = pmu_tf
+        self.q_g = q_g
+        self.huber_c = huber_c
+        self.iterations = iterations
+        self.v_prior = v_prior
+
+    def _rules(self):
+        return self._model_rules() + [
+            ("q_g", in_range(self.q_g, 0, low_open=True), "a number > 0 (the balance noise, a fraction of the bus current)"),
+            ("huber_c", in_range(self.huber_c, 0, low_open=True), "a number > 0 (standard deviations)"),
+            ("iterations", in_range(self.iterations, 1, integer=True), "an integer >= 1"),
+            ("v_prior", in_range(self.v_prior, 0, low_open=True), "a number > 0 [p.u.]"),
+        ]
+
+    def check_params(self):
+        check_rules(self, self._rules())
+
+    # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
+    def _fit(self, problem, train, val, seed):
+        super()._fit(problem, train, val, seed)
+        self._balance_scale()
+
+    def _restore(self, arrays, directory):
+        super()._restore(arrays, directory)
+        self._balance_scale()
+
+    def _balance_scale(self):
+        """sigma_g (n_bus,): q_g times each bus's current scale at the intact operating point of the
+        filter's model: the sum of the magnitudes of the net currents that meet there (each branch's,
+        the load's, each machine's), plus a floor of 0.1 p.u. Model errors (a line's reactance, a
+        load) misstate these currents by a fraction, not the balance's gross terms (Y_bb V_b is
+        hundreds of p.u. on a short line)."""
+        m = self.filter_model_
+        op = m.operating_point()
+        v0 = op.v0
+        Y = m.admittance(op, Topology()).tocoo()
+        off = Y.row != Y.col
+        branch = np.zeros(m.n_bus)
+        np.add.at(branch, Y.row[off], np.abs(Y.data[off] * (v0[Y.col[off]] - v0[Y.row[off]])))
+        y_mach = np.zeros(m.n_bus, complex)
+        np.add.at(y_mach, m.gen_bus, 1.0 / (1j * m.xpp_sys))
+        # the diagonal's rest: the line charging and shunts (Y_bb + sum of the off-diagonals), the load
+        shunt = np.asarray(Y.tocsr().sum(axis=1)).ravel() - op.y_load - y_mach
+        ctx = m.context([(op, Topology())])
+        i_mach = np.zeros(m.n_bus)
+        e0 = m.emf(op.x0[None], ctx)[0][0]
+        np.add.at(i_mach, m.gen_bus, np.abs((e0 - v0[m.gen_bus]) / (1j * m.xpp_sys)))
+        scale = branch + np.abs(shunt * v0) + np.abs(op.y_load * v0) + i_mach + 0.1
+        self.sigma_g_ = float(self.q_g) * scale
+        emf = [np.asarray(m.idx[k], int) for k in EMF_KINDS]
+        gen = {name: g for g, name in enumerate(m.gen_names)}
+        # the EMF states of each kind and their machines (GENSAL has no psi1q, GENCLS no flux)
+        self.emf_states_ = [(k, j, np.array([gen[m.state_owners[i]] for i in j], int))
+                            for k, j in zip(EMF_KINDS, emf) if j.size]
+
+    def fit_info(self):
+        return {"q_g": float(self.q_g), "huber_c": float(self.huber_c), "iterations": int(self.iterations),
+                "v_prior": float(self.v_prior)}
+
+    # ---- streaming --------------------------------------------------------------------------------
+    def init_state(self, events=None):
+        events = as_event_info(events)
+        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events)
+        m = self.filter_model_
+        nb = m.n_bus
+        ys = [m.admittance(proc.op, topo) for topo in proc.topologies]
+        # the balance's Jacobian in u = [Re V, Im V]: [[G, -B], [B, G]] per topology
+        yri = [scipy.sparse.bmat([[Y.real, -Y.imag], [Y.imag, Y.real]], format="coo") for Y in ys]
+        return {"proc": proc, "k": 0, "t": 0.0, "y": proc.y0(), "P": np.diag(self.p0_**2), "nis": [],
+                "failure": None, "theta_out": None, "zf": None, "Y": ys, "Yri": yri,
+                "w": np.ones(nb), "injection": False, "n_injection": 0, "iterations_used": 0,
+                "u": None, "disturbed": 0,
+                # the EKF's disturbance test runs when the fault is not told (events breakers or none)
+                "handling": not (events is not None and events.knows_fault)}
+
+    def _frame(self, state, z_t):
+        st = dict(state)
+        if st["failure"] is not None:
+            st["k"] += 1
+            return st, np.full(len(self.out_src_), np.nan)
+        proc = st["proc"]
+        z = np.asarray(z_t, dtype=float)
+        t = st["k"] * self.dt_
+        try:
+            if st["k"] == 0:
+                st["y"] = yield from self._align_angles(proc, st["y"], z)
+            else:
+                y1, F = yield (proc, "propagate_linearized", st["y"], t - self.dt_, t)
+                FPF = F @ st["P"] @ F.T
+                st["y"], st["P"] = y1, FPF + (self._q_disturbance() if st["injection"] else np.diag(self.q_**2))
+            v = (yield (proc, "network", st["y"][None, : proc.nx], t))[0]
+            disturbed = False
+            if st["handling"] and st["k"] > 0 and st["disturbed"] < DIST_MAX_FRAMES:
+                disturbed = yield from self._chi2_disturbed(st, proc, z, t)
+            if disturbed and not st["injection"]:  # this frame's prior takes the disturbed process noise
+                st["P"] = FPF + self._q_disturbance()
+            post = self._update(st, proc, z, v, t, freeze_machines=disturbed)
+            if st["k"] > 0 and post[-1] and not (st["injection"] or disturbed):
+                # an injection the prediction did not have (a fault just on): this frame's prior takes
+                # the disturbed process noise too, and the update is done again from it
+                st["P"] = FPF + self._q_disturbance()
+                post = self._update(st, proc, z, v, t)
+            was = st["injection"]
+            st["y"], st["P"], u, value, rows, injection = post
+            st["injection"] = injection or disturbed
+            st["disturbed"] = st["disturbed"] + 1 if st["injection"] else 0
+            if was and not st["injection"] and st["handling"]:
+                # the disturbance is over (the fault cleared): re-anchor, as the EKF does
+                st["P"] = st["P"] + np.diag((REANCHOR * self.p0_) ** 2)
+            st["n_injection"] += int(st["injection"])
+            st["u"] = u
+            if not st["injection"] and rows:  # the divergence watch judges the frames the model explains
+                st["nis"] = (st["nis"] + [value / rows])[-25:]
+            st["P"] = repair_covariance(st["P"])
+            why = self._diverged(st)
+        except (CovarianceError, np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+            why = f"{type(exc).__name__}: {exc}"
+        if why:
+            st["failure"] = {"kind": "diverged", "t": t, "reason": why}
+            st["k"] += 1
+            return st, np.full(len(self.out_src_), np.nan)
+        nb = self.filter_model_.n_bus
+        out = self._outputs_at(st, proc, st["u"][:nb] + 1j * st["u"][nb:])
+        st["k"] += 1
+        return st, out
+
+    # ---- the residuals and their Jacobian -------------------------------------------------------------
+    def residuals(self, st, proc, s, z, keep, t):
+        """(r, the balance residual g (n_bus,) complex): r = [z - h(s) over the channels ``keep``
+        (angles wrapped, deg), -g as 2 n_bus real rows], at the stacked state s (N,)."""
+        m = self.filter_model_
+        n, nb = proc.n, m.n_bus
+        y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
+        h = self._pmu_h(proc, y, v)[keep]
+        r_pmu = z[keep] - h
+        theta = (keep % 3) == 1
+        r_pmu[theta] = _wrap_deg(r_pmu[theta])
+        g = self._balance(st, proc, y, v, t)
+        return np.concatenate([r_pmu, -g.real, -g.imag]), g
+
+    def _pmu_h(self, proc, y, v):
+        """PMU channels (3k,) from the bus voltages v (n_bus,) and the lag states: V, theta deg, f."""
+        zl = y[proc.nx:]
+        vp = v[proc.cols]
+        theta = zl + _wrap_rad(np.angle(vp) - zl)
+        out = np.empty(3 * len(proc.cols))
+        out[0::3] = np.abs(vp)
+        out[1::3] = np.rad2deg(theta)
+        out[2::3] = 1.0 + (theta - zl) / (self.filter_model_.omega_b * self.pmu_tf)
+        return out
+
+    def _balance(self, st, proc, y, v, t):
+        """g = Y V - I_N(E''(x)) - I_zip(V) (n_bus,) complex in the topology of the interval ending at t."""
+        m = self.filter_model_
+        seg = proc.segment_before(t)
+        ctx = proc.ctx[seg]
+        e = m.emf(y[None, : proc.nx], ctx)[0]
+        return st["Y"][seg] @ v - m.norton_current(e)[0] - m.load_current(v[None], ctx)[0]
+
+    def jacobian(self, st, proc, s, keep, t):
+        """J = -d r / d s (the rows' derivative, m x N), sparse CSR, assembled from triplets in one
+        call: the PMU rows and Y analytic, the EMF columns exact (linear in the fluxes; j E'' in
+        delta), the ZIP loads by forward differences."""
+        m = self.filter_model_
+        n, nb = proc.n, m.n_bus
+        y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
+        seg = proc.segment_before(t)
+        ctx = proc.ctx[seg]
+        parts = [self._pmu_triplets(proc, v, keep)]
+        yr = st["Yri"][seg]  # COO of [[G, -B], [B, G]]: the balance rows' u columns
+        parts.append((yr.row, yr.col + n, yr.data))
+        parts.append(self._emf_triplets(proc, y, ctx))
+        if not m._linear_loads:
+            parts.append(self._zip_triplets(v, ctx, n))
+        mp = keep.size
+        rows = np.concatenate([parts[0][0]] + [p[0] + mp for p in parts[1:]])
+        cols = np.concatenate([p[1] for p in parts])
+        vals = np.concatenate([p[2] for p in parts])
+        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(mp + 2 * nb, n + 2 * nb))
+
+    def _pmu_triplets(self, proc, v, keep):
+        """The PMU rows' derivatives: V, theta (deg) and f of PMU j in its bus's Re V, Im V, and f in
+        its lag state; only the channels ``keep``, renumbered in their order."""
+        m = self.filter_model_
+        n, nb = proc.n, m.n_bus
+        k = len(proc.cols)
+        vp = v[proc.cols]
+        a2 = np.maximum(np.abs(vp) ** 2, 1e-12)
+        a = np.sqrt(a2)
+        d_th = (-vp.imag / a2, vp.real / a2)  # d theta / d (Re V, Im V), rad
+        kf = m.omega_b * self.pmu_tf
+        j = np.arange(k)
+        rows, cols, vals = [], [], []
+        for c, (dr, di) in enumerate(((vp.real / a, vp.imag / a), (np.rad2deg(d_th[0]), np.rad2deg(d_th[1])),
+                                     (d_th[0] / kf, d_th[1] / kf))):
+            rows += [3 * j + c, 3 * j + c]
+            cols += [n + proc.cols, n + nb + proc.cols]
+            vals += [dr, di]
+        rows.append(3 * j + 2)
+        cols.append(proc.nx + j)
+        vals.append(np.full(k, -1.0 / kf))
+        rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        new = np.full(3 * k, -1)
+        new[keep] = np.arange(keep.size)
+        ok = new[rows] >= 0
+        return new[rows[ok]], cols[ok], vals[ok]
+
+    def _emf_triplets(self, proc, y, ctx):
+        """-d[Re; Im] I_N / dx: E''_g depends on machine g's own states only, so one batched EMF
+        call perturbs each kind of EMF state on every machine at once."""
+        m = self.filter_model_
+        nb = m.n_bus
+        x = y[: proc.nx]
+        pert = np.repeat(x[None], len(self.emf_states_) + 1, axis=0)
+        for r, (kind, j, _) in enumerate(self.emf_states_):
+            if kind != "delta":
+                pert[r, j] += 1.0  # E'' is linear in the fluxes: a unit step gives the slope exactly
+        e = m.emf(pert, ctx)[0]
+        e0 = e[-1]
+        rows, cols, vals = [], [], []
+        for r, (kind, j, g) in enumerate(self.emf_states_):
+            de = 1j * e0[g] if kind == "delta" else e[r, g] - e0[g]
+            c = -de / (1j * m.xpp_sys[g])  # d(-I_N)/dx at the machine's bus
+            b = m.gen_bus[g]
+            rows += [b, nb + b]
+            cols += [j, j]
+            vals += [c.real, c.imag]
+        return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+    def _zip_triplets(self, v, ctx, n):
+        """-d[Re; Im] I_zip / du: each bus's load current depends on its own voltage only; forward
+        differences in Re V and Im V, every bus at once."""
+        m = self.filter_model_
+        nb = m.n_bus
+        eps = 1e-7 * (1.0 + np.abs(v))
+        i = m.load_current(np.stack([v + eps, v + 1j * eps, v]), ctx)
+        d_re, d_im = (i[0] - i[2]) / eps, (i[1] - i[2]) / eps
+        b = np.arange(nb)
+        rows = np.concatenate([b, nb + b, b, nb + b])
+        cols = np.concatenate([n + b, n + b, n + nb + b, n + nb + b])
+        vals = -np.concatenate([d_re.real, d_re.imag, d_im.real, d_im.imag])
+        return rows, cols, vals
+
+    # ---- the update -------------------------------------------------------------------------------
+    def _update(self, st, proc, z, v_prior, t, freeze_machines=False):
+        """The iterated, reweighted update of one frame (see the module docstring); returns
+        (y, P, u, the PMU rows' weighted squared residual, its row count, whether a bus carries an
+        injection the model does not have). ``freeze_machines``: the model's states keep their
+        prediction (their prior spread is left out of the solve and kept); the bus voltages and the
+        PMU lags are estimated."""
+        m = self.filter_model_
+        n, nb, nx = proc.n, m.n_bus, proc.nx
+        keep = self._usable_channels(z)
+        s_pr = np.concatenate([st["y"], v_prior.real, v_prior.imag])
+        P_prior = st["P"]
+        P = P_prior
+        if freeze_machines:
+            P = P_prior.copy()
+            P[:nx, :] = 0.0
+            P[:, :nx] = 0.0
+        r2 = self.r_[keep] ** 2
+        sg2 = self.sigma_g_**2
+        s = self._start(proc, s_pr, z, keep)
+        mp = keep.size
+        for it in range(int(self.iterations)):
+            r, g = self.residuals(st, proc, s, z, keep, t)
+            J = self.jacobian(st, proc, s, keep, t)
+            Jy, Ju = J[:, :n], J[:, n:]
+            JPy = (Jy @ P)  # (m, n) dense: sparse rows times the dense prior
+            # the balance rows' variance from the machine states' prior: a bus whose residual the
+            # machines' uncertainty explains is not an unknown injection
+            var_x = np.asarray(Jy[mp:].multiply(JPy[mp:]).sum(axis=1)).ravel()
+            w = self._weights(g, var_x)
+            S = np.asarray(Jy @ JPy.T) + self.v_prior**2 * (Ju @ Ju.T).toarray()
+            S[np.diag_indices_from(S)] += np.concatenate([r2, sg2 / w, sg2 / w])
+            L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
+            nu = r + J @ (s - s_pr)
+            a = scipy.linalg.cho_solve((L, True), nu, check_finite=False)
+            step = np.concatenate([JPy.T @ a, self.v_prior**2 * (Ju.T @ a)])
+            s_new = s_pr + step
+            moved = float(np.max(np.abs(s_new - s)))
+            s = s_new
+            if moved < STEP_TOL:
+                break
+        st["iterations_used"] = it + 1
+        r, g = self.residuals(st, proc, s, z, keep, t)
+        w = self._weights(g, var_x)
+        st["w"] = w
+        # the covariance at the last linearisation: P - (J_y P)' S^-1 (J_y P) for y's block
+        W = scipy.linalg.solve_triangular(L, JPy, lower=True, check_finite=False)
+        P_post = P - W.T @ W
+        value = float(np.sum(r[:mp] ** 2 / r2)) if mp else 0.0
+        if freeze_machines:  # no cross-covariance was used, none is created: the x block is the prior's
+            P_post[:nx, :nx] = P_prior[:nx, :nx]
+        return s[:n], 0.5 * (P_post + P_post.T), s[n:], value, mp, bool(np.min(w) < INJECTION_W)
+
+    def _start(self, proc, s_pr, z, keep):
+        """The Gauss-Newton's first point: the prior with the measured phasors put in at the PMU buses
+        whose V and theta are usable. The balance residuals there then show at once a fault the
+        prediction does not have, so the first weights already see it (from the prior alone, where
+        the network is the model's, every weight is 1 and the first step spreads the fault's
+        current over the machines)."""
+        s = s_pr.copy()
+        nb = self.filter_model_.n_bus
+        have = np.zeros(3 * len(proc.cols), bool)
+        have[keep] = True
+        ok = have[0::3] & have[1::3]
+        b = proc.cols[ok]
+        v = z[0::3][ok] * np.exp(1j * np.deg2rad(z[1::3][ok]))
+        s[proc.n + b], s[proc.n + nb + b] = v.real, v.imag
+        return s
+
+    def _chi2_disturbed(self, st, proc, z, t):
+        """The EKF's disturbance test on this frame's PMU innovations, with the bus voltages as the
+        model's network gives them from the prior y (h(y), H = dh/dy, S = H P H' + R): whether their
+        normalised innovation squared exceeds DIST_FACTOR times the (1 - DIST_P) point of chi2(m).
+        The balance weights see an injection only where PMUs look at it; this test sees that the
+        PMUs' network is not the model's from any PMU (a remote fault at one PMU)."""
+        keep = self._usable_channels(z)
+        if not keep.size:
+            return False
+        y, P = st["y"], st["P"]
+        H = (yield (proc, "jacobian_measure", y, t))[keep]
+        h = (yield (proc, "measure", y[None], t))[0, keep]
+        nu = z[keep] - h
+        theta = (keep % 3) == 1
+        nu[theta] = _wrap_deg(nu[theta])
+        hc = proc.h_cols
+        Hc = H[:, hc]
+        S = Hc @ P[np.ix_(hc, hc)] @ Hc.T + np.diag(self.r_[keep] ** 2)
+        d2, _ = cho_nis(nu, S)
+        return d2 > DIST_FACTOR * _chi2_point(1.0 - DIST_P, keep.size)
+
+    def _q_disturbance(self):
+        """The EKF's disturbed process noise (:meth:`EKF._q_disturbance`), and for every flux state at
+        least FLUX_STEP per frame: a fault the prediction does not have moves the subtransient
+        fluxes within a frame (T''d0 ~ 30 ms), and without room there the update would explain the
+        changed E'' by turning the rotor angle instead."""
+        Q = super()._q_disturbance()
+        m = self.filter_model_
+        d = np.diag(Q).copy()
+        for k in ("psi1d", "psi2q"):  # the subtransient windings; the transient ones (T'd0, T'q0 ~ 1 s) move slowly
+            d[m.sl[k]] = np.maximum(d[m.sl[k]], FLUX_STEP**2)
+        d[m.n_states:] = np.maximum(d[m.n_states:], LAG_STEP**2)
+        return np.diag(d)
+
+    def _weights(self, g, var_x):
+        """Huber's weights per bus on the balance residual g (n_bus,) complex, standardised by the
+        balance noise and the variance ``var_x`` (2 n_bus,) that the machine states' prior gives each
+        row: rho_b = sqrt of the mean of g_r^2 / (sigma_g,b^2 + var_r) over the bus's two rows."""
+        nb = g.size
+        sg2 = self.sigma_g_**2
+        rho = np.sqrt(0.5 * (g.real**2 / (sg2 + var_x[:nb]) + g.imag**2 / (sg2 + var_x[nb:])))
+        return np.minimum(1.0, self.huber_c / np.maximum(rho, 1e-300))
+
+    def _diverged(self, st):
+        why = super()._diverged(st)
+        if why is None and st["u"] is not None and not np.isfinite(st["u"]).all():
+            return "non-finite bus voltages"
+        if why is None and st["u"] is not None:
+            nb = self.filter_model_.n_bus
+            vabs = np.hypot(st["u"][:nb], st["u"][nb:])
+            if np.any(vabs > PLAUSIBLE["flux"]):
+                return f"implausible bus voltage {vabs.max():.4g} p.u."
+        return why
+

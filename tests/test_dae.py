@@ -1,0 +1,118 @@
+"""The DAE estimator: the network equation it weighs, exactness in the oracle world, the robust weights
+through a fault it is not told of, its Jacobian against finite differences, the contract, bad input."""
+
+import numpy as np
+import pytest
+
+from dsebench.bench.metrics import summary
+from dsebench.estimators.base import InvalidParameter, Problem
+from dsebench.estimators.dae import DAE
+from dsebench.estimators.events import EventInfo
+from dsebench.estimators.kalman import EKF
+from dsebench.estimators.testing import check_data, check_estimator
+from dsebench.grid_models.dynamics import Fault, GridModel, Topology
+from dsebench.grid_models.pmu import PMUModel, channel_names, measure
+from dsebench.grid_models.simulate import Scenario, simulate
+
+FAULT = Scenario(fault=Fault(branch="16-17", location=0.4), t_fault=0.4, t_clear=0.52, trip=True)
+ALL = tuple(range(1, 40))
+
+
+def _stream(layout, pmu, duration, noise_model=None):
+    d = check_data()
+    X = simulate(d.problem.grid, [FAULT], duration=duration).full_state()
+    Z, _ = measure(X, d.problem.variables, layout, pmu, seed=0)
+    problem = Problem(layout, tuple(channel_names(layout)), d.problem.variables, d.problem.units, 0.02,
+                      grid=d.problem.grid, noise_model=noise_model)
+    return X, Z, problem
+
+
+def test_the_admittance_matrix_balances_the_network_solution(ieee39):
+    """Y V = I_N(E'') at the network's own solution: intact, a line fault (its node eliminated), a bus fault."""
+    m = GridModel(ieee39)
+    op = m.operating_point()
+    x = op.x0 + 1e-2 * np.random.default_rng(0).standard_normal((3, m.n_states))
+    for topo in (Topology(), Topology(fault=Fault(branch="16-17", location=0.4)), Topology(fault=Fault(bus=16))):
+        ctx = m.context([(op, topo)])
+        v = m.network(x, ctx)
+        g = (m.admittance(op, topo) @ v.T).T - m.norton_current(m.emf(x, ctx)[0]) - m.load_current(v, ctx)
+        assert np.abs(g).max() < 1e-10 * np.abs(v).max()
+
+
+def test_with_the_exact_model_and_the_fault_told_it_reproduces_the_state():
+    """No noise, the oracle's events, the simulator's step (4 RK4 sub-steps of 5 ms): every variable,
+    the fault-on voltages included, to 1e-6 of its scale."""
+    X, Z, problem = _stream(ALL, PMUModel(alpha=0.0), 0.8)
+    est = DAE(substeps=4).fit(problem)
+    run = est.run_streams(Z, [EventInfo.from_scenario(FAULT, "oracle")])
+    scale = np.abs(X[0]).max(axis=0) + 1e-9
+    err = np.abs(run.X[0] - X[0]) / scale
+    assert err.max() < 1e-6, (problem.variables[int(err.max(axis=0).argmax())], err.max())
+    fault_on = slice(21, 26)  # the samples at 0.42 ... 0.50 s
+    v_cols = [i for i, n in enumerate(problem.variables) if n.startswith("V_")]
+    assert X[0][fault_on][:, v_cols].min() < 0.5  # the fault is deep, and its voltages are reproduced
+    assert err[fault_on][:, v_cols].max() < 1e-6
+
+
+def test_the_faulted_buses_weights_drop_during_a_fault_it_is_not_told_of():
+    """Told only the breaker operation, with C37.118 PMU errors: the balance weights of the faulted line's
+    ends fall while the fault is on and return to 1 after clearing; no other bus is weighted down before
+    the fault; and it estimates the state better than the EKF told the same."""
+    X, Z, problem = _stream(ALL, PMUModel(error_model="c37.118"), 1.2, "c37.118")
+    told = EventInfo.from_scenario(FAULT, "breakers")
+    est = DAE().fit(problem)
+    m = problem.grid
+    ends = [m.bus_pos[16], m.bus_pos[17]]
+    state = est.init_state(told)
+    w, out = [], []
+    for z in Z[0]:
+        state, x = est.step(state, z)
+        w.append(state["w"].copy())
+        out.append(x)
+    w = np.array(w)
+    assert w[:21].min() == 1.0  # before the fault (first sample with it on: 0.42 s, frame 21)
+    assert w[21:26, ends].max(axis=1).max() < 0.1  # both ends of the faulted line, every fault-on frame
+    assert w[34:, ends].min() > 0.9  # back after clearing (0.52 s, frame 26), the line open
+    assert est.stream_failures(state) == []
+    kinds = [n.split("_")[0] for n in problem.variables]
+    dae = summary(X, np.array(out)[None], problem.variables, kinds)
+    ekf = summary(X, EKF().fit(problem).run_streams(Z, [told]).X, problem.variables, kinds)
+    assert dae["l2rel"] < ekf["l2rel"] and dae["l2rel_V"] < 0.5 < ekf["l2rel_V"], (dae["l2rel"], ekf["l2rel"])
+
+
+def test_its_jacobian_matches_finite_differences(ieee39):
+    """J = -dr/ds (PMU rows, the balance with ZIP loads, during a fault) against central differences."""
+    model = GridModel(ieee39, load_model=(0.4, 0.3, 0.3))
+    layout = (4, 16, 39)
+    d = check_data()
+    problem = Problem(layout, tuple(channel_names(layout)), d.problem.variables, d.problem.units, 0.02, grid=model)
+    est = DAE().fit(problem)
+    state = est.init_state(EventInfo.from_scenario(FAULT, "oracle"))
+    proc = state["proc"]
+    t = 0.46  # the fault on
+    rng = np.random.default_rng(1)
+    y = proc.y0() + 1e-3 * rng.standard_normal(proc.n)
+    v = proc.network(y[None, :proc.nx], t)[0] * (1 + 0.01 * rng.standard_normal(model.n_bus))
+    s = np.concatenate([y, v.real, v.imag])
+    z = proc.measure(y[None], t)[0]
+    keep = est._usable_channels(z)
+    J = est.jacobian(state, proc, s, keep, t).toarray()
+    eps = 1e-6 * (1 + np.abs(s))
+    fd = np.empty_like(J)
+    for j in range(len(s)):
+        sp, sm = s.copy(), s.copy()
+        sp[j] += eps[j]
+        sm[j] -= eps[j]
+        fd[:, j] = -(est.residuals(state, proc, sp, z, keep, t)[0] - est.residuals(state, proc, sm, z, keep, t)[0]) / (2 * eps[j])
+    np.testing.assert_allclose(J, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+
+
+def test_contract():
+    check_estimator(DAE())
+
+
+@pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
+                                          ("iterations", 1.5), ("v_prior", 0.0)])
+def test_bad_hyperparameters_are_named(param, value):
+    with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
+        DAE(**{param: value}).fit(check_data().problem)
