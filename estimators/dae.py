@@ -7,36 +7,49 @@ State of a frame, s = (y, u) with N = n + 2 n_bus entries:
   (:class:`dsebench.estimators.grid_process.GridProcess`), carried from frame to frame with its
   covariance P;
 - u (2 n_bus): the bus voltages in rectangular coordinates, [Re V (n_bus), Im V (n_bus)] p.u.,
-  re-predicted at each frame from the model's network (the algebraic part of the DAE) with a wide
-  spread ``v_prior`` and no correlation with y: what ties them to the machines is the network's
-  current balance below, weighed like a measurement.
+  started at each frame from the model's network (the algebraic part of the DAE) with a spread
+  ``v_prior`` (10 p.u. by default: no information, only a finite covariance) and no correlation
+  with y. What sets them is the PMUs and the network's current balance below, weighed like a
+  measurement; a tighter prior pulls the voltages to the model's network, which a fault it is not
+  told of makes wrong (at one PMU, 0.1 p.u. scored 18.7 % against 7.5 % with 10).
 
 Each frame k:
 
 1. **predict** y as the EKF does (RK4 sub-steps of the model, the network solved inside, through
-   the topologies the estimator is told of; F its linearisation): y^- , P^- = F P F' + Q; and
-   u^- = the network's bus voltages at y^-, covariance ``v_prior``^2 I;
-2. **update** by Gauss-Newton on the stacked residuals (an iterated EKF, ``iterations`` steps):
+   the topologies the estimator is told of; F its linearisation): y^-, P^- = F P F' + Q;
+2. **update** by Gauss-Newton on the stacked residuals (an iterated EKF, at most ``iterations``
+   steps), started from the prior with the measured phasors put in at the PMU buses:
 
    - the PMU rows: |V_b|, theta_b (deg, the angle nearest the lag state) and
      f_b = 1 + (theta_b - z_b)/(omega_b Tf) of each usable channel, functions of u_b and z_b only,
      noise R (the EKF's rule);
-   - the current balance of every bus, Y V - I_N(E''(x)) - I_zip(V) = 0 (Y from
+   - the current balance of every bus, g_b = (Y V - I_N(E''(x)) - I_zip(V))_b = 0 (Y from
      :meth:`dsebench.grid_models.dynamics.GridModel.admittance`, rebuilt for each topology told, I_N the
-     machines' Norton currents, I_zip the ZIP loads' currents), two real rows per bus with noise
-     sigma_g,b = ``q_g`` times the bus's current scale (sum_j |Y_bj| |V0_j| at the operating point):
-     model mismatch, not near zero;
-   - **Huber weights** (iteratively reweighted): a bus whose balance residual rho_b = |g_b| /
-     (sqrt 2 sigma_g,b) exceeds ``huber_c`` has its rows' variance divided by w_b = huber_c / rho_b.
-     A faulted bus the estimator is not told of, or a wrong load, then becomes an unknown injection
-     by itself; no rule looks at the truth;
+     machines' Norton currents E''/jX''d, I_zip the ZIP loads' currents), two real rows per bus with
+     noise sigma_g,b = ``q_g`` times the bus's current scale (the net currents that meet there at
+     the operating point: branches, load, machines): model mismatch, not near zero;
+   - **Huber weights** (iteratively reweighted, each step): a bus whose standardised balance residual
+     rho_b (by sigma_g,b and the variance its rows get from the prior of the machine states)
+     exceeds ``huber_c`` has its rows' variance divided by w_b = huber_c / rho_b. A faulted line the
+     estimator is not told of, or a wrong load, then becomes an unknown injection at its buses by
+     itself; no rule looks at the truth. A machine bus whose residual the machine's own uncertainty
+     explains keeps its weight: it is the machine's state that is off, not the network;
 
    each step s_{i+1} = s^- + P^- J' S^-1 (r_i + J (s_i - s^-)), J the sparse Jacobian of the rows at
    s_i (``scipy.sparse``), S = J P^- J' + W factored by Cholesky, never inverted; then
    P = P^- - P^- J' S^-1 J P^- at the last step, of which y's block goes on.
-3. when a bus's weight ended below ``INJECTION_W`` (an injection the model does not have: a fault
-   on), the next frame's prediction takes the EKF's disturbed process noise (10 Q, and each rotor
-   speed at least dt / 2H): the machines' prediction does not see that injection.
+
+Told only the breakers (or nothing), it also runs the EKF's disturbance rules
+(:class:`dsebench.estimators.kalman.EKF`) in this form:
+
+- the EKF's chi-square test on the frame's PMU innovations (the voltages from the model's network):
+  a disturbed frame's machine states keep their prediction (the EKF's predict-only), while the bus
+  voltages and the PMU lags are estimated;
+- while a disturbance is on (that test, or a bus weight below ``INJECTION_W``), the prior takes the
+  EKF's disturbed process noise (10 Q, each rotor speed at least dt / 2H) and room for the
+  subtransient fluxes (``FLUX_STEP``) and the lags (``LAG_STEP``), which the unseen fault moves
+  within a frame. The frame where an injection first appears is solved again from that prior;
+- when it ends, P grows by P0 (the EKF's re-anchoring).
 
 Jacobians: the PMU rows and Y are analytic; E'' is linear in the fluxes (their columns are exact
 unit differences, all machines at once) and dE''/d delta = j E''; the ZIP currents by forward
@@ -45,7 +58,9 @@ central differences of the residual function.
 
 What it is told: the ``EventInfo`` of the cell, the same as every estimator, and the design model
 (perturbed further by ``model_error`` as the EKF's). Its observability verdict is the EKF's
-(:mod:`dsebench.estimators.observability`), a fact about the layout.
+(:mod:`dsebench.estimators.observability`), a fact about the layout. Lockstep: ``run_streams``
+batches its model calls over the streams as the EKF's (:mod:`dsebench.estimators.lockstep`); its
+algebra is per stream.
 """
 
 from __future__ import annotations
@@ -69,8 +84,10 @@ FLUX_STEP = 0.1
 #: the same for the PMU lag states (rad): their prediction follows the model's bus angles, which the
 #: injection moves by up to tens of degrees; the PMUs' theta and f then set them
 LAG_STEP = 0.2
-#: the Gauss-Newton iteration stops early once no state moves by more than this (p.u. or rad)
-STEP_TOL = 1e-10
+#: the Gauss-Newton iteration stops early once no state moves by more than this (p.u. or rad): 1e-4
+#: of the PMUs' accuracy floor (1e-3 p.u., 0.05 deg). A quiet frame converges in 3 steps (the third
+#: moves ~1e-9); a fault's reweighting may use all ``iterations``
+STEP_TOL = 1e-7
 #: the EMF states, in the order of the EMF Jacobian's batched rows
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 

@@ -1,8 +1,9 @@
-"""Benchmark: the EKF and UKF on the full model of a case, one CPU core: per-step latency of one
-stream, and throughput per scenario-frame of a cell's streams in lockstep.
+"""Benchmark: the EKF, the UKF and the DAE estimator on the full model of a case, one CPU core: per-step
+latency of one stream, and throughput per scenario-frame of a cell's streams in lockstep.
 
-    python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layouts A1,A5] [--frames 150]
-                                [--streams 68] [--stream-frames 100] [--profile] [--markdown FILE]
+    python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layouts A1,A5] [--filters EKF,UKF,DAE]
+                                [--frames 150] [--streams 68] [--stream-frames 100] [--profile]
+                                [--markdown FILE]
 
 (defaults on a case other than ieee39: layouts A8,A5,A4,A1, 16 streams of 50 frames)
 
@@ -11,7 +12,7 @@ cleared at 1.1 s by opening the line, told), with the model's compiled kernel (n
 and with its numpy form (the model before the kernel), the two alternating frame by frame (this
 machine's speed drifts by up to 2x between runs: only side-by-side figures compare); and as the
 baseline the straightforward filterpy loop (fx/hx per sigma point; an EKF with Jacobians one state
-at a time).
+at a time; none for the DAE estimator, which has no filterpy form).
 
 Throughput: ``--streams`` scenarios (line faults across the case's lines, cleared by opening the
 line 40 to 180 ms later, told as breaker operations, C37.118 PMU errors), ``--stream-frames`` frames
@@ -206,11 +207,15 @@ def _throughput(cls, case_name, layout_name, n, frames, rounds=4):
 
 
 def main():
+    from dsebench.estimators.dae import DAE
     from dsebench.estimators.kalman import EKF, UKF
+
+    filters = {"EKF": EKF, "UKF": UKF, "DAE": DAE}
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="ieee39", help="a built-in case or a case file (default ieee39)")
     ap.add_argument("--layouts", default=None, help="comma-separated layouts (default ieee39 A1,A5; npcc A8,A5,A4,A1)")
+    ap.add_argument("--filters", default="EKF,UKF,DAE", help="comma-separated, of EKF, UKF, DAE")
     ap.add_argument("--profile", action="store_true", help="also print where our filters' step time goes")
     ap.add_argument("--frames", type=int, default=150, help="frames of the latency stream")
     ap.add_argument("--baseline-frames", type=int, default=10)
@@ -219,19 +224,23 @@ def main():
     ap.add_argument("--stream-frames", type=int, default=None, help="their frames (default 100; 50 on a larger case)")
     ap.add_argument("--markdown", help="also write the tables to this file")
     args = ap.parse_args()
+    unknown = sorted(set(args.filters.split(",")) - set(filters))
+    if unknown:
+        ap.error(f"unknown filter {', '.join(unknown)} (allowed: {', '.join(filters)})")
+    chosen = [(f, filters[f]) for f in args.filters.split(",")]
     small = args.case == "ieee39"  # the committed runs' sizes: a larger case costs 3-10x per frame
     args.layouts = args.layouts or ("A1,A5" if small else "A8,A5,A4,A1")
     args.streams = args.streams if args.streams is not None else (68 if small else 16)
     args.stream_frames = args.stream_frames or (100 if small else 50)
     lines = [f"`python bench/perf/kalman.py --case {args.case} --layouts {args.layouts} --frames {args.frames} "
-             f"--baseline-frames {args.baseline_frames} "
+             f"--baseline-frames {args.baseline_frames} --filters {args.filters} "
              f"--streams {args.streams} --stream-frames {args.stream_frames}`, one core of {platform.machine()} "
              f"({_cpu()}), {time.strftime('%Y-%m-%d')}.", "",
              "Latency per 20 ms frame of one stream, ms (p50 / p99):", "",
              "| layout | PMUs | filter | n | kernel (numba) | numpy model | numpy / kernel | filterpy loop |",
              "|---|---|---|---|---|---|---|---|"]
     for layout in args.layouts.split(","):
-        for name, cls in (("EKF", EKF), ("UKF", UKF)):
+        for name, cls in chosen:
             ests = {}
             for kernel in ("numba", "numpy"):
                 problem, data, scen = _problem(layout, case_name=args.case, kernel=kernel)
@@ -239,12 +248,12 @@ def main():
             res = _interleaved_steps(ests, data.Z[0], scen, args.frames)
             if args.profile:
                 _profile(f"{name} {layout}", ests["numba"], data.Z[0], scen, min(args.frames, 40))
-            base = (_naive_ekf_times if name == "EKF" else _naive_ukf_times)(ests["numba"], data.Z[0], scen,
-                                                                               args.baseline_frames)
+            naive = {"EKF": _naive_ekf_times, "UKF": _naive_ukf_times}.get(name)
+            base = f"{np.median(naive(ests['numba'], data.Z[0], scen, args.baseline_frames)):.0f}" if naive else "-"
             k, p = res["numba"], res["numpy"]
             lines.append(f"| {layout} | {len(problem.layout)} | {name} | {ests['numba'].q_.size} | {np.median(k):.2f} / "
                          f"{np.percentile(k, 99):.2f} | {np.median(p):.2f} / {np.percentile(p, 99):.2f} | "
-                         f"{np.median(p) / np.median(k):.2f} | {np.median(base):.0f} |")
+                         f"{np.median(p) / np.median(k):.2f} | {base} |")
             print(lines[-1], flush=True)
     if args.streams:
         lines += ["", f"Throughput, {args.streams} scenarios x {args.stream_frames} frames (breakers told, C37.118 "
@@ -253,7 +262,7 @@ def main():
                   "| layout | filter | lockstep, kernel | loop, kernel | lockstep, numpy | loop, numpy (before) | "
                   "before / lockstep kernel | max difference |", "|---|---|---|---|---|---|---|---|"]
         for layout in args.layouts.split(","):
-            for name, cls in (("EKF", EKF), ("UKF", UKF)):
+            for name, cls in chosen:
                 t, diff = _throughput(cls, args.case, layout, args.streams, args.stream_frames)
                 lines.append(f"| {layout} | {name} | {t['lockstep numba']:.2f} | {t['loop numba']:.2f} | "
                              f"{t['lockstep numpy']:.2f} | {t['loop numpy']:.2f} | "
