@@ -71,7 +71,7 @@ import scipy.sparse
 
 from dsebench.grid_models.dynamics import Topology
 
-from .base import check_rules, in_range
+from .base import in_range
 from .events import as_event_info
 from .grid_process import GridProcess, _wrap_deg, _wrap_rad
 from .kalman import DIST_FACTOR, DIST_MAX_FRAMES, DIST_P, PLAUSIBLE, REANCHOR, _chi2_point, _KalmanBase
@@ -106,7 +106,8 @@ class DAE(_KalmanBase):
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
                  huber_c=1.345, iterations=4, v_prior=10.0):
-        # not the EKF's disturbance_handling: the robust weights replace those rules
+        # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
+        # estimator and runs whenever the fault is not told
         self.model_error = model_error
         self.model_seed = model_seed
         self.substeps = substeps
@@ -124,9 +125,6 @@ class DAE(_KalmanBase):
             ("iterations", in_range(self.iterations, 1, integer=True), "an integer >= 1"),
             ("v_prior", in_range(self.v_prior, 0, low_open=True), "a number > 0 [p.u.]"),
         ]
-
-    def check_params(self):
-        check_rules(self, self._rules())
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
     def _fit(self, problem, train, val, seed):
