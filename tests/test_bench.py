@@ -52,7 +52,7 @@ def test_shipped_suites_load():
     assert {"smoke", "paper-pmu-count", "paper-placement", "paper-noise", "full"} <= names
     for n in names:
         assert load_suite(n).cells()
-    assert len(load_suite("paper-pmu-count").cells()) == 64  # 8 estimators (2 baselines, 2 searches) x A1..A8
+    assert len(load_suite("paper-pmu-count").cells()) == 72  # 9 estimators (2 baselines, 2 searches) x A1..A8
     for n in names:  # every shipped suite carries the baselines
         assert {"mean", "linear"} <= {e.name for e in load_suite(n).estimators}, n
 

@@ -98,7 +98,7 @@ def test_npcc_suite_expands_on_the_npcc_case(npcc_dir):
 
     suite = load_suite("npcc-pmu-count")
     cells = suite.cells()
-    assert len(cells) == 8 * 6 * 2 and {c.layout for c in cells} == {f"A{k}" for k in range(1, 9)}
+    assert len(cells) == 8 * 7 * 2 and {c.layout for c in cells} == {f"A{k}" for k in range(1, 9)}
     assert {c.events for c in cells} == {"breakers"} and {c.mismatch for c in cells} == {0.0, 0.05}
 
 
