@@ -74,7 +74,7 @@ from dsebench.grid_models.dynamics import Topology
 from .base import in_range
 from .events import as_event_info
 from .grid_process import GridProcess, _wrap_deg, _wrap_rad
-from .kalman import DIST_FACTOR, DIST_MAX_FRAMES, DIST_P, PLAUSIBLE, REANCHOR, _chi2_point, _KalmanBase
+from .kalman import DIST_FACTOR, DIST_MAX_FRAMES, DIST_P, NIS_WINDOW, PLAUSIBLE, REANCHOR, _chi2_point, _KalmanBase
 from .kalman_core import CovarianceError, cho_nis, repair_covariance
 
 #: a bus whose final Huber weight is below this carries an injection the model does not have
@@ -130,10 +130,12 @@ class DAE(_KalmanBase):
     def _fit(self, problem, train, val, seed):
         super()._fit(problem, train, val, seed)
         self._balance_scale()
+        self._emf_layout()
 
     def _restore(self, arrays, directory):
         super()._restore(arrays, directory)
         self._balance_scale()
+        self._emf_layout()
 
     def _balance_scale(self):
         """sigma_g (n_bus,): q_g times each bus's current scale at the intact operating point of the
@@ -158,9 +160,13 @@ class DAE(_KalmanBase):
         np.add.at(i_mach, m.gen_bus, np.abs((e0 - v0[m.gen_bus]) / (1j * m.xpp_sys)))
         scale = branch + np.abs(shunt * v0) + np.abs(op.y_load * v0) + i_mach + 0.1
         self.sigma_g_ = float(self.q_g) * scale
+
+    def _emf_layout(self):
+        """``emf_states_``: (kind, state indices, their machines) of each kind of EMF state the model
+        has (GENSAL has no psi1q, GENCLS no flux): the EMF Jacobian's batched rows."""
+        m = self.filter_model_
         emf = [np.asarray(m.idx[k], int) for k in EMF_KINDS]
         gen = {name: g for g, name in enumerate(m.gen_names)}
-        # the EMF states of each kind and their machines (GENSAL has no psi1q, GENCLS no flux)
         self.emf_states_ = [(k, j, np.array([gen[m.state_owners[i]] for i in j], int))
                             for k, j in zip(EMF_KINDS, emf) if j.size]
 
@@ -221,7 +227,7 @@ class DAE(_KalmanBase):
             st["n_injection"] += int(st["injection"])
             st["u"] = u
             if not st["injection"] and rows:  # the divergence watch judges the frames the model explains
-                st["nis"] = (st["nis"] + [value / rows])[-25:]
+                st["nis"] = (st["nis"] + [value / rows])[-NIS_WINDOW:]
             st["P"] = repair_covariance(st["P"])
             why = self._diverged(st)
         except (CovarianceError, np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
