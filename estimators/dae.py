@@ -74,7 +74,7 @@ from dsebench.grid_models.dynamics import Topology
 from .base import in_range
 from .events import as_event_info
 from .grid_process import GridProcess, _wrap_deg, _wrap_rad
-from .kalman import DIST_FACTOR, DIST_MAX_FRAMES, DIST_P, NIS_WINDOW, PLAUSIBLE, REANCHOR, _chi2_point, _KalmanBase
+from .kalman import NIS_WINDOW, PLAUSIBLE, REANCHOR, _KalmanBase
 from .kalman_core import CovarianceError, cho_nis, repair_covariance
 
 #: a bus whose final Huber weight is below this carries an injection the model does not have
@@ -207,7 +207,7 @@ class DAE(_KalmanBase):
                 st["y"], st["P"] = y1, FPF + (self._q_disturbance() if st["injection"] else np.diag(self.q_**2))
             v = (yield (proc, "network", st["y"][None, : proc.nx], t))[0]
             disturbed = False
-            if st["handling"] and st["k"] > 0 and st["disturbed"] < DIST_MAX_FRAMES:
+            if st["handling"] and st["k"] > 0:  # the test's own rules decide; this only skips its model calls
                 disturbed = yield from self._chi2_disturbed(st, proc, z, t)
             if disturbed and not st["injection"]:  # this frame's prior takes the disturbed process noise
                 st["P"] = FPF + self._q_disturbance()
@@ -365,8 +365,7 @@ class DAE(_KalmanBase):
         injection the model does not have). ``freeze_machines``: the model's states keep their
         prediction (their prior spread is left out of the solve and kept); the bus voltages and the
         PMU lags are estimated."""
-        m = self.filter_model_
-        n, nb, nx = proc.n, m.n_bus, proc.nx
+        n, nx = proc.n, proc.nx
         keep = self._usable_channels(z)
         s_pr = np.concatenate([st["y"], v_prior.real, v_prior.imag])
         P_prior = st["P"]
@@ -428,25 +427,15 @@ class DAE(_KalmanBase):
         return s
 
     def _chi2_disturbed(self, st, proc, z, t):
-        """The EKF's disturbance test on this frame's PMU innovations, with the bus voltages as the
-        model's network gives them from the prior y (h(y), H = dh/dy, S = H P H' + R): whether their
-        normalised innovation squared exceeds DIST_FACTOR times the (1 - DIST_P) point of chi2(m).
-        The balance weights see an injection only where PMUs look at it; this test sees that the
-        PMUs' network is not the model's from any PMU (a remote fault at one PMU)."""
+        """The EKF's disturbance test (:meth:`_is_disturbed`) on this frame's PMU innovations, with the
+        bus voltages as the model's network gives them from the prior y (the EKF's h, H and S). The
+        balance weights see an injection only where PMUs look at it; this test sees that the PMUs'
+        network is not the model's from any PMU (a remote fault at one PMU)."""
         keep = self._usable_channels(z)
         if not keep.size:
             return False
-        y, P = st["y"], st["P"]
-        H = (yield (proc, "jacobian_measure", y, t))[keep]
-        h = (yield (proc, "measure", y[None], t))[0, keep]
-        nu = z[keep] - h
-        theta = (keep % 3) == 1
-        nu[theta] = _wrap_deg(nu[theta])
-        hc = proc.h_cols
-        Hc = H[:, hc]
-        S = Hc @ P[np.ix_(hc, hc)] @ Hc.T + np.diag(self.r_[keep] ** 2)
-        d2, _ = cho_nis(nu, S)
-        return d2 > DIST_FACTOR * _chi2_point(1.0 - DIST_P, keep.size)
+        _, _, res, _, _, S = yield from self._linearised_innovation(st, proc, z, keep, t)
+        return self._is_disturbed(st, cho_nis(res[keep], S)[0], keep.size)
 
     def _q_disturbance(self):
         """The EKF's disturbed process noise (:meth:`EKF._q_disturbance`), and for every flux state at

@@ -307,6 +307,23 @@ class _KalmanBase(Estimator):
         return st, out
 
     # ---- the disturbance rules (events not told): detect, inflate, robustify, re-anchor ---------------
+    def _linearised_innovation(self, st, proc, z, keep, t):
+        """The EKF's innovation terms at the prior y, P of the stream: (H, h(y) of every channel, the
+        residual z - h (angles wrapped), P H' and H P H' over the channels ``keep``, S = H P H' + R).
+
+        H is zero outside the columns h_cols (the EMF states and the lags): the products run over
+        those only (on npcc 296 of 474 columns at 140 PMUs), the same numbers as the full products."""
+        y, P = st["y"], st["P"]
+        H_all = yield (proc, "jacobian_measure", y, t)
+        h_all = (yield (proc, "measure", y[None], t))[0]
+        res = z - h_all
+        res[1::3] = _wrap_deg(res[1::3])
+        hc = proc.h_cols
+        Hc = H_all[np.ix_(keep, hc)]
+        PHT = P[:, hc] @ Hc.T
+        HPH = Hc @ PHT[hc]
+        return H_all, h_all, res, PHT, HPH, HPH + np.diag(self.r_[keep] ** 2)
+
     def _is_disturbed(self, st, d2, m):
         """The chi-square test of one frame's innovations: d2 = nu' S^-1 nu over its m channels above
         DIST_FACTOR times the (1 - DIST_P) point of chi2(m). Only while handling, and for at most
@@ -462,18 +479,8 @@ class EKF(_KalmanBase):
     def _update(self, st, proc, z, keep, t):
         kf = st["filter"]
         y, P = st["y"], st["P"]
-        H_all = yield (proc, "jacobian_measure", y, t)
-        h_all = (yield (proc, "measure", y[None], t))[0]
+        H_all, h_all, res, PHT, HPH, S_all = yield from self._linearised_innovation(st, proc, z, keep, t)
         r2 = self.r_**2
-        res = z - h_all
-        res[1::3] = _wrap_deg(res[1::3])
-        # H is zero outside the columns h_cols (the EMF states and the lags): the products run over
-        # those only (on npcc 296 of 474 columns at 140 PMUs), the same numbers as the full products
-        hc = proc.h_cols
-        Hc = H_all[np.ix_(keep, hc)]
-        PHT = P[:, hc] @ Hc.T
-        HPH = Hc @ PHT[hc]
-        S_all = HPH + np.diag(r2[keep])
         # over every usable channel, gated or not: divergence watch; its factor serves the gain below
         consistency, S_cho = cho_nis(res[keep], S_all)
         disturbed = self._is_disturbed(st, consistency, keep.size)
