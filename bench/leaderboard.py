@@ -186,13 +186,15 @@ def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str
     for point, part in _points(ok):
         title = point_title(dict(zip(AXES, point)))
         layouts = _layout_order(part["layout"])
-        rows, missing = [], []
+        rows, missing, any_bound = [], [], False
         for est, kind in _ordered(part):
             sub = part[part["estimator"] == est]
             cells = []
             for lay in layouts:
                 at = sub[sub["layout"] == lay]
                 text = _fmt(at[metric].tolist())
+                bound = text != "–" and _is_budget_bound(at)
+                any_bound = any_bound or bound
                 if with_ci and len(at) and text != "–":
                     ci = evidence.interval(at["key"].iloc[0])
                     if ci:
@@ -202,9 +204,11 @@ def metric_table(df: pd.DataFrame, metric: str, evidence=None) -> list[tuple[str
                     col = evidence.columns.get((title, lay))
                     if col is not None and col.wins and col.best == est and col.runner_up is not None:
                         text = f"**{text}**"
-                cells.append(text)
+                cells.append(text + (BUDGET_MARK if bound else ""))
             rows.append([_row_label(est, kind)] + cells)
         text = tabulate(rows, headers=["estimator"] + layouts, tablefmt="github", disable_numparse=True)
+        if any_bound:
+            text += "\n\n" + BUDGET_NOTE
         if with_ci:
             text += "\n\n" + _ties_and_power(evidence, title, layouts)
             if missing:
@@ -379,6 +383,46 @@ def search_table(df: pd.DataFrame) -> str | None:
                                    "search [CPU min]"], tablefmt="github")
 
 
+BUDGET_MARK = "†"
+BUDGET_NOTE = (f"{BUDGET_MARK} budget-bound fit: it ran to its epoch cap and its validation loss was still reaching new "
+               "lows in its last 10 % of epochs, so more training would probably lower its error "
+               "(`docs/estimators.md`, \"Learning curves\").")
+
+
+def _is_budget_bound(rows: pd.DataFrame) -> bool:
+    return "budget_bound" in rows.columns and rows["budget_bound"].fillna(False).astype(bool).any()
+
+
+def fits_table(df: pd.DataFrame) -> str | None:
+    """One row per fit that trains in epochs: how long it ran against its cap, what ended it, the
+    epoch kept, its CPU cost and the budget-bound flag (the learning curves' figure shows them)."""
+    if "epochs_run" not in df.columns:
+        return None
+    ok = df[(df["status"] == "ok") & df["epochs_run"].notna()]
+    if ok.empty:
+        return None
+    order = _layout_order(ok["layout"])
+    rows = []
+    for _, part in ok.groupby("fit_key" if "fit_key" in ok.columns else ["estimator", "layout"], sort=False):
+        r = part.iloc[0]
+        cap = r.get("epochs_cap")
+        stopped = r.get("stopped_early")
+        cpu = r.get("fit_cpu_s")
+        search = r.get("search_cpu_s")
+        known = lambda v: v is not None and not (isinstance(v, float) and np.isnan(v))  # noqa: E731
+        rows.append([r["estimator"], r["layout"], r["noise_model"] or f"α={r['noise']:g}",
+                     f"{int(r['epochs_run'])} / {int(cap)}" if known(cap) else f"{int(r['epochs_run'])}",
+                     ("early stopping" if bool(stopped) else "cap") if known(stopped) else "?",
+                     int(r["selected_epoch"]) + 1 if known(r.get("selected_epoch")) else "–",
+                     f"{cpu / 60:.1f}" if known(cpu) else "–",
+                     f"{search / 60:.1f}" if known(search) else "–",
+                     BUDGET_MARK + " yes" if _is_budget_bound(part) else "no"])
+    rows.sort(key=lambda x: (x[0], order.index(x[1]), x[2]))
+    return tabulate(rows, headers=["estimator", "layout", "noise", "epochs run / cap", "ended by", "epoch kept",
+                                   "kept fit [CPU min]", "search [CPU min]", "budget-bound"],
+                    tablefmt="github", disable_numparse=True)
+
+
 def point_title(p: dict) -> str:
     title = f"{world_name(p['mismatch'], p['events'], p.get('simulator', 'dsebench'))}; " \
             f"{noise_name(p['noise'], p['noise_model'])}"
@@ -535,6 +579,11 @@ def render_detail(df: pd.DataFrame, suite_name: str, command: str, plots: list[s
     search = search_table(df)
     if search:
         parts += ["## Configurations chosen on the validation split, and the search's cost", "", search, ""]
+    fits = fits_table(df)
+    if fits:
+        parts += ["## Learned fits: epochs, what ended them, CPU cost, budget-bound flags", "",
+                  "One row per fit that trains in epochs (a fit serves every world of its layout); the figure "
+                  "*learning-curves* plots each one's validation error against epochs and CPU time.", "", fits, ""]
     obs = observability_table(df)
     if obs:
         parts += ["## Observability of each layout (linearised, at the pre-fault operating point)", "", obs, ""]

@@ -192,3 +192,41 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
                  + (f" (ensembles on {', '.join(unions)})" if unions else "") + f"; {_world_of(sub)}")
     fig.tight_layout()
     return _save(fig, path, dpi=90)
+
+
+def learning_curves(curves: pd.DataFrame | None, path: Path) -> Path | None:
+    """Validation error against epochs and against CPU minutes, one row of panels per learned
+    estimator, one line per fit (layout, and noise where fits differ in it), the kept epoch marked
+    (a star); a budget-bound fit's line is dashed and says so in the legend."""
+    if curves is None or curves.empty or not np.isfinite(curves["val_error"]).any():
+        return None
+    ests = list(dict.fromkeys(curves["estimator"]))
+    fig, axes = plt.subplots(len(ests), 2, figsize=(10.0, 3.0 * len(ests)), squeeze=False)
+    several_noises = curves.groupby("estimator")[["noise", "noise_model"]].nunique(dropna=False).max().max() > 1
+    for (ax_e, ax_t), est in zip(axes, ests):
+        part = curves[curves["estimator"] == est]
+        keys = sorted(dict.fromkeys(part["fit_key"]), key=lambda k: _layout_order(part["layout"]).index(
+            part.loc[part["fit_key"] == k, "layout"].iloc[0]))
+        for key in keys:
+            c = part[part["fit_key"] == key]
+            r = c.iloc[0]
+            label = str(r["layout"]) + (f", {r['noise_model'] or f'α={r.noise:g}'}" if several_noises else "")
+            bound = bool(c["budget_bound"].iloc[0])
+            style = dict(ls="--" if bound else "-", lw=1.2)
+            line, = ax_e.plot(c["epoch"] + 1, c["val_error"], label=label + (" (budget-bound)" if bound else ""),
+                              **style)
+            ax_t.plot(c["cpu_s"] / 60.0, c["val_error"], color=line.get_color(), **style)
+            sel = c[c["selected"].astype(bool)]
+            if len(sel):
+                ax_e.plot(sel["epoch"] + 1, sel["val_error"], "*", color=line.get_color(), ms=9)
+                ax_t.plot(sel["cpu_s"] / 60.0, sel["val_error"], "*", color=line.get_color(), ms=9)
+        for ax, xlabel in ((ax_e, "epoch"), (ax_t, "CPU minutes (process, all threads)")):
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("validation ℓ2,rel [%]")
+            ax.set_yscale("log")
+            ax.grid(alpha=0.3, which="both")
+        ax_e.set_title(f"{est}: validation error per epoch (★ kept)", fontsize=9)
+        ax_t.set_title(f"{est}: against CPU time", fontsize=9)
+        ax_e.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return _save(fig, path, dpi=90)

@@ -14,6 +14,7 @@ from . import plots
 from .compare import read_results
 from .evidence import gather
 from .leaderboard import render, render_detail
+from .runner import read_curves
 
 #: where boards go by default: leaderboards/ of the working folder, as results/ is (from the
 #: project root, its committed boards; elsewhere, a user's own folder, never the installed package)
@@ -52,12 +53,14 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
         df["l2rel_high"] = [c[1] if c else np.nan for c in ci]
     scores_path = results_dir / "scores.parquet"
     scores = pd.read_parquet(scores_path) if scores_path.exists() else None
+    curves = read_curves(results_dir, df)
     made = []
     variables = _variable_names(df)
     for name, fn in (("error-vs-pmus", lambda p: plots.error_vs_pmus(df, p)),
                      ("distribution", lambda p: plots.distribution(df, scores, p)),
                      ("heatmap", lambda p: plots.heatmap(df, p)),
-                     ("reconstruction", lambda p: plots.reconstruction(df, results_dir, variables, p))):
+                     ("reconstruction", lambda p: plots.reconstruction(df, results_dir, variables, p)),
+                     ("learning-curves", lambda p: plots.learning_curves(curves, p))):
         path = out / f"{suite_name}-{name}.png"
         if fn(path) is not None:
             made.append(path.name)

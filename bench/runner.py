@@ -194,8 +194,7 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
             return state
         except Exception:  # an unreadable saved fit is refitted
             shutil.rmtree(fit_dir, ignore_errors=True)
-    Z, _ = ds.measurements(buses, pmu, seed=cell.seed, f_nominal_hz=float(case.frequency_hz))
-    X = np.asarray(ds.X, dtype=np.float64)
+    Z, X = training_data(ds, buses, pmu, cell.seed, float(case.frequency_hz), cell.estimator.train_mismatch)
 
     def part(name):  # no events: a fit must not depend on the world it will be scored in
         idx = ds.split_index(name)
@@ -206,6 +205,31 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
     state["fit_s"] = time.perf_counter() - t0
     _save_fit(est, fit_dir, state["fit_s"])
     return state
+
+
+def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch: float = 0.0):
+    """(Z, X) of every scenario, from which a fit takes its training and validation rows.
+
+    ``train_mismatch`` 0: the dataset's own trajectories (the design model). Above 0 (randomised
+    designs): the training and validation scenarios' rows come from the worlds of those splits at
+    that mismatch, each scenario on its own drawn grid (:func:`dsebench.grid_models.worlds.world_entropy`:
+    their seeds never meet a test world's); the test rows stay the dataset's, and no fit uses them.
+    The measurements are drawn over all rows as :func:`world_test_data` draws them, so a scenario
+    gets the same noise whichever grid it ran on."""
+    if not train_mismatch:
+        Z, _ = ds.measurements(buses, pmu, seed=seed, f_nominal_hz=f_nominal_hz)
+        return Z, np.asarray(ds.X, dtype=np.float64)
+    from dsebench.grid_models.pmu import measure, pmu_columns
+    from dsebench.grid_models.worlds import build_world
+
+    X = np.array(ds.X, dtype=np.float64)
+    for split in ("train", "val"):
+        world = build_world(ds, float(train_mismatch), seed=int(seed), split=split)
+        X[world.index] = world.X
+    cols = pmu_columns(ds.variable_names, buses)
+    Z, _ = measure(X[:, :, cols], [ds.variable_names[c] for c in cols], buses, pmu, seed=seed,
+                   dataset_rate=ds.rate, f_nominal_hz=f_nominal_hz)
+    return Z, X
 
 
 def _save_fit(est, fit_dir: Path, fit_s: float) -> None:
@@ -234,6 +258,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     if st["skip"]:
         return {"status_detail": f"skipped: {st['skip']}"}
     ds, est, problem = st["ds"], st["est"], st["problem"]
+    write_curve(out_dir, st["key"], est)
     scen = ds.scenario_list()
     test_idx = ds.split_index("test")
     cap = int(evaluation.get("test_scenarios", 0))
@@ -289,6 +314,38 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
             "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), **by_phase, "status_detail": ""}
+
+
+CURVES = "curves"  # OUT/curves/FIT_KEY.csv: the learning curve of a fit that trains in epochs
+
+
+def write_curve(out_dir: Path, fit_key: str, est) -> None:
+    """Keep the fit's learning curve (once per fit, whichever of its cells runs first)."""
+    path = Path(out_dir) / CURVES / f"{fit_key}.csv"
+    if path.exists():
+        return
+    curve = est.learning_curve()
+    if curve is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda p: curve.to_frame().to_csv(p, index=False))
+
+
+def read_curves(results_dir, df: pd.DataFrame) -> pd.DataFrame | None:
+    """The learning curves of the fits behind the cells of ``df`` (by ``fit_key``), with each fit's
+    estimator label, layout and noise; None where there are none."""
+    d = Path(results_dir) / CURVES
+    if not d.is_dir() or "fit_key" not in df.columns:
+        return None
+    parts = []
+    for key, rows in df[df["fit_key"].notna()].groupby("fit_key", sort=False):
+        path = d / f"{key}.csv"
+        if path.exists():
+            r = rows.iloc[0]
+            parts.append(pd.read_csv(path).assign(fit_key=key, estimator=r["estimator"], layout=r["layout"],
+                                                  noise=r.get("noise"), noise_model=r.get("noise_model"),
+                                                  seed=r.get("seed")))
+    return pd.concat(parts, ignore_index=True) if parts else None
 
 
 SCORES = "scores"  # OUT/scores/KEY.parquet (the long per-scenario table) and KEY.npz (its pooled sums)
@@ -604,6 +661,12 @@ def _build_worlds(ds, cells, jobs, progress):
     for sim, m, seed in sorted({(c.simulator, c.mismatch, 0 if c.simulator != "dsebench" else c.seed)
                                 for c in cells if c.mismatch or c.simulator != "dsebench"}):
         _world(ds, sim, m, seed, progress=progress, n_jobs=max(1, jobs))
+    # randomised training designs: the training and validation splits' worlds, likewise once
+    from dsebench.grid_models.worlds import build_world
+
+    for m, seed in sorted({(c.estimator.train_mismatch, c.seed) for c in cells if c.estimator.train_mismatch}):
+        for split in ("train", "val"):
+            build_world(ds, float(m), seed=int(seed), split=split, n_jobs=max(1, jobs), progress=progress)
 
 
 def _share_cores(jobs: int) -> None:

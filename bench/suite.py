@@ -15,6 +15,9 @@ A suite::
     name = "shred"                       # a registered estimator
     label = "SHRED"                      # optional, the leaderboard row name
     params = { epochs = 3 }              # its hyperparameters
+    train_mismatch = 0.05                # optional: trained on randomised designs (the training and
+                                         #   validation scenarios re-simulated on grids drawn at this
+                                         #   mismatch, seeds apart from every test world's); default 0
     [[estimators]]
     name = "ensemble"
     label = "SHRED mean B1-B3"
@@ -56,7 +59,7 @@ SUITES_DIR = Path(__file__).resolve().parent / "suites"
 TOP_KEYS = {"name", "description", "dataset", "evaluation", "estimators", "sweep"}
 DATASET_KEYS = {"preset", "scenarios", "seed"}
 EVAL_KEYS = {"test_scenarios", "latency_steps", "breaker_delay"}
-ESTIMATOR_KEYS = {"name", "label", "params", "layouts"}
+ESTIMATOR_KEYS = {"name", "label", "params", "layouts", "train_mismatch"}
 SWEEP_KEYS = {"layout", "noise", "dropout", "mismatch", "events", "simulator", "seeds"}
 SWEEP_DEFAULTS = {"noise": [0.0], "dropout": [0.0], "mismatch": [0.0], "events": ["oracle"],
                   "simulator": ["dsebench"], "seeds": [0]}
@@ -82,10 +85,15 @@ class EstimatorSpec:
     layouts: tuple | None = None  # an ensemble over these layouts (its own layout axis value)
     target: str = ""  # a file target made absolute (what the runner loads), else ""
     sources: tuple = ()  # sha256 of every estimator file the spec names: an edited file is a new fit
+    #: randomised designs: the training and validation scenarios re-simulated on grids drawn at this
+    #: mismatch (the worlds' law, their own seeds); 0: the design model's own trajectories
+    train_mismatch: float = 0.0
 
     def key(self) -> str:
         return json.dumps({"name": self.name, "params": self.params, "layouts": self.layouts,
-                           **({"sources": list(self.sources)} if self.sources else {})}, sort_keys=True)
+                           **({"sources": list(self.sources)} if self.sources else {}),
+                           **({"train_mismatch": repr(float(self.train_mismatch))} if self.train_mismatch else {})},
+                          sort_keys=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,7 +115,8 @@ class Cell:
         return {"suite": self.suite, "estimator": self.estimator.label, "estimator_name": self.estimator.name,
                 "params": json.dumps(self.estimator.params, sort_keys=True), "layout": self.layout,
                 "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
-                "simulator": self.simulator, "mismatch": self.mismatch, "events": self.events, "seed": self.seed}
+                "simulator": self.simulator, "mismatch": self.mismatch, "events": self.events, "seed": self.seed,
+                "train_mismatch": self.estimator.train_mismatch}
 
     def fit_key(self, dataset_hash: str, code_version: str) -> str:
         """What the fitted estimator depends on: everything but the world."""
@@ -240,11 +249,15 @@ def load_suite(spec: str) -> Suite:
         if layouts is not None:
             layouts = tuple(_list_of(path, f"{where}.layouts", layouts, str))
         label = e.get("label", e["name"])
+        tm = e.get("train_mismatch", 0.0)
+        if not isinstance(tm, (int, float)) or isinstance(tm, bool) or not 0 <= tm < 1:
+            _fail(path, f"{where}.train_mismatch", f"train_mismatch {tm!r} must be a fraction in [0, 1) (the "
+                  "mismatch of the randomised designs the estimator is trained on; 0: the design model)")
         if label in labels:
             _fail(path, f"{where}.label", f"label {label!r} is used twice")
         labels.add(label)
         specs.append(EstimatorSpec(e["name"], label, params, layouts, target if target != e["name"] else "",
-                                   tuple(sources)))
+                                   tuple(sources), float(tm)))
 
     sw = data["sweep"]
     for k, why in RETIRED_KEYS.items():
@@ -368,7 +381,7 @@ def _check_params_table(path, where, table, params, known, sources) -> str:
 def _check_estimator_params(path, suite, case):
     """Build each estimator as its first cell will and check its hyperparameters' values, so that
     a wrong value fails now, naming the key, and not in every cell once the dataset is built."""
-    from dsebench.estimators.base import InvalidParameter
+    from dsebench.estimators.base import TRAINING_DATA, InvalidParameter
 
     cells = suite.cells()
     for i, spec in enumerate(suite.estimators):
@@ -376,11 +389,15 @@ def _check_estimator_params(path, suite, case):
         if cell is None:
             continue
         try:
-            build_estimator(cell, case).check_params()
+            est = build_estimator(cell, case)
+            est.check_params()
         except InvalidParameter as exc:  # a single member table serves all members: its copies fail at [0]
             _fail(path, f"estimators[{i}].params.{exc.param}", str(exc))
         except (ValueError, TypeError, DsebenchError) as exc:
             _fail(path, f"estimators[{i}].params", str(exc))
+        if spec.train_mismatch and TRAINING_DATA not in est.needs:
+            _fail(path, f"estimators[{i}].train_mismatch", f"{spec.label!r} is fitted on no training data, so "
+                  "randomised training designs do not apply to it (a learned estimator's option)")
 
 
 def layout_buses(layout: str, case) -> list[int]:

@@ -328,6 +328,12 @@ class Estimator(abc.ABC):
         the same kind of CPU."""
         return {}
 
+    def learning_curve(self):
+        """The fit's :class:`~dsebench.estimators.learning.LearningCurve` (per epoch: losses,
+        validation error, CPU seconds), for an estimator that trains in epochs; None (the default)
+        for one that does not (a closed-form fit, a filter)."""
+        return None
+
     def layout_diagnostics(self) -> dict:
         """Facts about the PMU layout the estimator found in fit (e.g. observability), for the tables."""
         return {}

@@ -41,6 +41,7 @@ import numpy as np
 
 from .base import TRAINING_DATA, Estimator, InvalidParameter, Resumable, check_rules, in_range
 from .lagwindow import advance_window, hold_fill, input_scaler, mean_l2rel, pad_with_first
+from .learning import LearningCurve
 from .svd import fit_basis, svd_rank  # noqa: F401  (svd_rank: re-exported, tests import it from here)
 from .window_kernel import WindowKernel
 
@@ -147,8 +148,10 @@ class SHRED(Estimator, Resumable):
 
     After ``fit``: ``history_``, one row per epoch: epoch, training loss, validation loss and
     mean l2,rel [%] of the averaged weights, the same two of the raw weights (NaN without
-    averaging and once they are no longer validated); ``selected_``: the epoch and the weights
-    ("average" or "raw") kept.
+    averaging and once they are no longer validated); ``epoch_cpu_s_``: the process CPU seconds
+    (all threads) spent by the end of each epoch, validation included; ``stopped_early_``: whether
+    early stopping (not the ``epochs`` cap) ended it; ``selected_``: the epoch and the weights
+    ("average" or "raw") kept. :meth:`learning_curve` gives all of it as one curve.
     """
 
     name = "shred"
@@ -287,8 +290,24 @@ class SHRED(Estimator, Resumable):
         self.__dict__.pop("_training", None)  # its tensors and optimiser go now, not at the next collection
 
     def fit_info(self):
-        return {"svd_rank": int(self.rank_), "epochs_run": int(len(self.history_)),
-                "selected_epoch": int(self.selected_["epoch"]), "train_precision": self.train_precision_used_}
+        curve = self.learning_curve()
+        return {"svd_rank": int(self.rank_), "epochs_run": int(len(self.history_)), "epochs_cap": curve.cap,
+                "selected_epoch": int(self.selected_["epoch"]), "stopped_early": curve.stopped_early,
+                "budget_bound": curve.budget_bound,
+                "fit_cpu_s": float(curve.cpu_s[-1]) if len(curve.cpu_s) else 0.0,
+                "train_precision": self.train_precision_used_}
+
+    def learning_curve(self) -> LearningCurve:
+        """Per epoch: the training and validation loss (the averaged weights'), the validation
+        mean l2,rel [%] of the better candidate (the averaged or, early on, the raw weights) and
+        the CPU seconds so far; the cap is ``epochs`` (in a staged search: the rung reached)."""
+        self.check_fitted()
+        h = self.history_
+        with np.errstate(invalid="ignore"):
+            error = np.fmin(h[:, 3], h[:, 5]) if len(h) else np.zeros(0)
+        return LearningCurve(epoch=h[:, 0].astype(int), train_loss=h[:, 1], val_loss=h[:, 2], val_error=error,
+                             cpu_s=np.asarray(self.epoch_cpu_s_, dtype=float), selected_epoch=int(self.selected_["epoch"]),
+                             cap=int(self.epochs), stopped_early=bool(self.stopped_early_))
 
     # ---- inference --------------------------------------------------------------------------------
     def _decode(self, coeffs: np.ndarray) -> np.ndarray:
@@ -344,6 +363,8 @@ class SHRED(Estimator, Resumable):
         return {"z_mean": self.z_mean_, "z_std": self.z_std_, "x_mean": self.x_mean_, "x_std": self.x_std_,
                 "basis": self.basis_, "singular_values": self.singular_values_, "history": self.history_,
                 "selected": np.array([self.selected_["epoch"], self.selected_["weights"] == "raw"], dtype=np.int64),
+                "epoch_cpu_s": np.asarray(self.epoch_cpu_s_, dtype=float),
+                "stopped_early": np.array(bool(self.stopped_early_)),
                 "train_precision": np.array(self.train_precision_used_)}
 
     def _save_extra(self, directory: Path):
@@ -356,6 +377,9 @@ class SHRED(Estimator, Resumable):
         self.x_mean_, self.x_std_ = arrays["x_mean"], arrays["x_std"]
         self.basis_, self.singular_values_ = arrays["basis"], arrays["singular_values"]
         self.history_ = arrays["history"]
+        # fits saved before the CPU time and the stopping reason were recorded: unknown (NaN), not stopped
+        self.epoch_cpu_s_ = arrays.get("epoch_cpu_s", np.full(len(self.history_), np.nan))
+        self.stopped_early_ = bool(arrays["stopped_early"]) if "stopped_early" in arrays else False
         epoch, raw = (int(v) for v in arrays["selected"])
         self.selected_ = {"epoch": epoch, "weights": "raw" if raw else "average"}
         self.train_precision_used_ = str(arrays["train_precision"]) if "train_precision" in arrays else "unknown"
@@ -431,6 +455,7 @@ class _Training:
         self.raw_until = 5.0 / (1.0 - float(est.ema_decay)) if self.ema is not None else 0.0
         self.best, self.best_loss, self.best_score, self.bad_epochs = None, np.inf, np.inf, 0
         self.history, self.epoch, self.stopped, self.seconds = [], 0, False, 0.0
+        self.cpu_s, self.epoch_cpu_s = 0.0, []  # process CPU time of this run's epochs (not of other runs')
         self.rng_state = self._rng_state()
 
     def _rng_state(self):
@@ -473,7 +498,7 @@ class _Training:
         best validation score so far (inf without validation data)."""
         torch = _torch()
         est, net, ema = self.est, self.net, self.ema
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         self._set_rng_state(self.rng_state)
         while self.epoch < until and not self.stopped:
             epoch = self.epoch
@@ -495,6 +520,7 @@ class _Training:
             train_loss = total / self.per_epoch
             if not self.has_val:
                 self.history.append((epoch, train_loss, np.nan, np.nan, np.nan, np.nan))
+                self.epoch_cpu_s.append(self.cpu_s + time.process_time() - cpu0)
                 self.best = copy.deepcopy(self.scored.state_dict())
                 est.selected_ = {"epoch": epoch, "weights": "average" if ema is not None else "raw"}
                 continue
@@ -505,6 +531,7 @@ class _Training:
             val_loss, val_l2rel = scores[0]
             raw = scores[1] if len(scores) > 1 else (np.nan, np.nan)
             self.history.append((epoch, train_loss, val_loss, val_l2rel, *raw))
+            self.epoch_cpu_s.append(self.cpu_s + time.process_time() - cpu0)
             for name, model, (c_loss, c_l2rel) in zip(("average", "raw"), (self.scored, net), scores):
                 score = c_l2rel if est.select_on == "l2rel" else c_loss
                 if score < self.best_score - 1e-12:  # the weights kept: a copy, not a reference to the live tensors
@@ -519,6 +546,7 @@ class _Training:
                     self.stopped = True
         self.rng_state = self._rng_state()
         self.seconds += time.perf_counter() - t0
+        self.cpu_s += time.process_time() - cpu0
         return float(self.best_score)
 
     def finish(self) -> None:
@@ -528,6 +556,8 @@ class _Training:
         est.net_ = self.scored.to("cpu")
         est.history_ = np.array(self.history, dtype=float)
         est.fit_seconds_ = self.seconds
+        est.epoch_cpu_s_ = np.array(self.epoch_cpu_s, dtype=float)
+        est.stopped_early_ = bool(self.stopped)
         est.__dict__.pop("_training", None)  # the training tensors and optimiser go with it
 
 

@@ -185,6 +185,11 @@ class Tuned(Estimator):
     def layout_diagnostics(self):
         return self.best_.layout_diagnostics()
 
+    def learning_curve(self):
+        """The winner's curve, up to the rung it reached."""
+        self.check_fitted()
+        return self.best_.learning_curve()
+
     def fit_info(self):
         return {**self.best_.fit_info(), "selected_params": json.dumps(self.best_params_, sort_keys=True),
                 "search_cpu_s": float(self.search_cpu_s_), "search_evaluations": len(self.search_)}

@@ -14,6 +14,11 @@ flow or operating point fails, or whose scenario loses synchronism or blows up w
 one did not, is redrawn with the next ``attempt`` and counted (at most 20 attempts). m = 0
 simulates nothing: ``X`` is the dataset's rows bit for bit and every factor is 1.
 
+The training and validation splits' worlds (a learned estimator's randomised designs,
+``train_mismatch``) draw from ``SeedSequence([s, 0x7124A, k, attempt])`` instead: a second tag,
+so that no training grid can share its entropy with a test world's, whatever the seeds
+(:func:`world_entropy`).
+
 On disk, ``<dataset>/worlds/<split>-m<m:g>-s<seed>/`` (readable without dsebench):
 
 - ``X.npy``: float32 (n, T, n_vars), the dataset's variable order, rows in ``index`` order;
@@ -54,6 +59,8 @@ FORMAT = "dsebench-world/1"
 WORLD_VERSION = "1"
 #: The second word of every world's SeedSequence entropy [seed, SEED_TAG, scenario id, attempt].
 SEED_TAG = 0x6121D
+#: the same word for the worlds of the training and validation splits (randomised designs)
+TRAIN_SEED_TAG = 0x7124A
 MAX_ATTEMPTS = 20
 
 
@@ -137,15 +144,20 @@ def _nominal(name: str) -> GridCase:
     return _CASES[name]
 
 
+def world_entropy(seed: int, split: str, sid: int, attempt: int) -> list[int]:
+    """The SeedSequence entropy of the grid drawn for dataset scenario ``sid`` of ``split``."""
+    return [int(seed), SEED_TAG if split == "test" else TRAIN_SEED_TAG, int(sid), int(attempt)]
+
+
 def _world_scenario(case_name: str, mismatch: float, seed: int, sid: int, scenario: Scenario, sim: dict,
-                    require_stable: bool):
+                    require_stable: bool, split: str = "test"):
     """Draw grids for scenario ``sid`` until one simulates acceptably; (sid, X, factors, attempts, redraws, s)."""
     t0 = time.perf_counter()
     nominal = _nominal(case_name)
     redraws = []
     for attempt in range(MAX_ATTEMPTS):
         try:
-            case, factors = world_grid(nominal, mismatch, [seed, SEED_TAG, sid, attempt])
+            case, factors = world_grid(nominal, mismatch, world_entropy(seed, split, sid, attempt))
             X, stable, finite = _simulate_flags(case, factors, scenario, sim)
         except (DsebenchError, np.linalg.LinAlgError) as exc:
             reason = f"{type(exc).__name__}: {exc}"
@@ -167,6 +179,8 @@ def world_key(ds: Dataset, mismatch: float, seed: int, split: str) -> str:
     payload = {"format": FORMAT, "version": WORLD_VERSION, "dataset": ds.manifest["content_hash"],
                "case": case_fingerprint(ds.manifest["spec"]["case"]), "mismatch": repr(float(mismatch)),
                "seed": int(seed), "split": split}
+    if split != "test":  # the second tag's law (test worlds keep their keys: their builds stay valid)
+        payload["seed_tag"] = TRAIN_SEED_TAG
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
 
@@ -208,7 +222,7 @@ def build_world(ds: Dataset, mismatch: float, *, seed: int = 0, split: str = "te
         attempts = [1] * len(ids)
         redraws: list = []
     else:
-        results = _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress)
+        results = _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress, split)
         X = np.stack([results[k][0] for k in ids])
         factors = [results[k][1] for k in ids]
         attempts = [results[k][2] for k in ids]
@@ -221,7 +235,7 @@ def build_world(ds: Dataset, mismatch: float, *, seed: int = 0, split: str = "te
     return load_world(out)
 
 
-def _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress):
+def _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress, split="test"):
     """{scenario id: (X row, factors, attempts, redraws, seconds or None when resumed)}, chunks kept on disk."""
     chunks = keyed_chunks(out, key)
     scenarios = ds.scenario_list()
@@ -246,7 +260,7 @@ def _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress
         results[k] = (X, factors, attempts, redraws, secs)
         bar.update(1)
 
-    args = [(case_name, m, seed, k, scenarios[k], sim, bool(stable[k])) for k in todo]
+    args = [(case_name, m, seed, k, scenarios[k], sim, bool(stable[k]), split) for k in todo]
     n_jobs = n_jobs or min(os.cpu_count() or 1, 8)
     try:
         if n_jobs <= 1 or len(todo) <= 1:
@@ -263,7 +277,7 @@ def _simulate_world(ds, out, key, m, seed, ids, case_name, sim, n_jobs, progress
 def _write_world(out, ds, key, m, seed, split, ids, X, factors, attempts, redraws, names, sim, *, build_s, sim_s):
     X = np.ascontiguousarray(X, dtype=np.float32)
     params = {"format": FORMAT, "mismatch": m, "seed": seed, "split": split, "case": ds.manifest["spec"]["case"],
-              "seed_sequence": ["seed", SEED_TAG, "scenario", "attempt"],
+              "seed_sequence": ["seed", SEED_TAG if split == "test" else TRAIN_SEED_TAG, "scenario", "attempt"],
               "scenarios": [{"scenario": k, "attempts": a, "factors": f} for k, a, f in zip(ids, attempts, factors)],
               "redraws": redraws}
     files = {}

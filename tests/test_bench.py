@@ -3,6 +3,7 @@
 import json
 import re
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -98,6 +99,13 @@ def test_shipped_suites_load():
      "key 'estimators[0].params.members[0].name': missing"),
     ("[dataset]\n[[estimators]]\nname='ensemble'\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.members': must be a non-empty array"),
+    # randomised training designs: a fraction in [0, 1), for learned estimators only
+    ("[dataset]\n[[estimators]]\nname='sdn'\ntrain_mismatch=1.0\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].train_mismatch': train_mismatch 1.0 must be a fraction in [0, 1)"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\ntrain_mismatch='5%'\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].train_mismatch'"),
+    ("[dataset]\n[[estimators]]\nname='ekf'\ntrain_mismatch=0.05\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].train_mismatch': 'ekf' is fitted on no training data"),
 ])
 def test_suite_errors_name_the_key(tmp_path, text, message):
     p = tmp_path / "bad.toml"
@@ -195,6 +203,11 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     assert set(scores["phase"]) == {"all", "pre_fault", "fault_on", "first_second", "settled"}
     assert set(scores["key"]) == set(df.loc[df["status"] == "ok", "key"])  # every cell, floors included
     assert (lb / "tiny-heatmap.png").exists() and (lb / "tiny-reconstruction.png").exists()
+    # the learning curve of each SDN fit (one per layout, shared by both worlds), its figure and table;
+    # a 1-epoch fit is budget-bound, and its cells in the tables say so
+    assert len(list((out / "curves").glob("*.csv"))) == 2 and (lb / "tiny-learning-curves.png").exists()
+    assert "## Learned fits" in detail and "† yes" in detail and "1 / 1" in detail
+    assert "† budget-bound fit" in md and sdn["budget_bound"].all() and not sdn["stopped_early"].any()
 
     # report rebuilds from stored results without running anything
     monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("report must not run cells"))
@@ -207,6 +220,68 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     run_line = md.split("Reproduce: ")[1].splitlines()[0]
     assert again.split("Reproduce: ")[1].startswith(run_line + " (this file rebuilt")
     assert f"`dsebench report {out}" in again
+
+
+RANDOMISED = """
+description = "randomised training designs"
+[dataset]
+preset = "small"
+scenarios = 12
+[evaluation]
+test_scenarios = 1
+latency_steps = 2
+[[estimators]]
+name = "sdn"
+label = "SDN"
+params = { epochs = 1, window_fraction = 0.2 }
+[[estimators]]
+name = "sdn"
+label = "SDN (randomised 5 %)"
+train_mismatch = 0.05
+params = { epochs = 1, window_fraction = 0.2 }
+[sweep]
+layout = ["A8"]
+noise = [0.0]
+mismatch = [0.05]
+"""
+
+
+def test_randomised_training_designs(tmp_path, capsys):
+    from dsebench.grid_models.dataset import Dataset
+    from dsebench.grid_models.io import load_case
+    from dsebench.grid_models.perturb import draw_factors
+    from dsebench.grid_models.worlds import build_world, world_entropy
+
+    suite = tmp_path / "randomised.toml"
+    # train_mismatch = 0 is today's fit: the same cell and fit keys (so the same fit, bit for bit)
+    zero = tmp_path / "zero.toml"
+    zero.write_text(RANDOMISED.replace("train_mismatch = 0.05", "train_mismatch = 0").replace("randomised 5 %", "m0"))
+    plain, m0 = (load_suite(str(zero)).cells()[i] for i in (0, 1))
+    assert plain.key("h", "v") == m0.key("h", "v") and plain.fit_key("h", "v") == m0.fit_key("h", "v")
+    suite.write_text(RANDOMISED)
+    out = tmp_path / "res"
+    assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json"]) == 0
+    capsys.readouterr()
+    df = read_results(out).set_index("estimator")
+    rnd = df.loc["SDN (randomised 5 %)"]
+    assert rnd["train_mismatch"] == 0.05 and rnd["fit_key"] != df.loc["SDN", "fit_key"]
+    assert rnd["l2rel"] != df.loc["SDN", "l2rel"]  # other training data, another fit
+    ds = runner.dataset_for(load_suite(str(suite)).dataset)
+    assert isinstance(ds, Dataset)
+    test = build_world(ds, 0.05, seed=0, split="test")  # built by the run: loaded, not simulated
+    test_grids = {json.dumps(f, sort_keys=True) for f in test.factors}
+    design = json.dumps(draw_factors(load_case("ieee39"), 0.0, [0]), sort_keys=True)  # every factor 1
+    for split in ("train", "val"):
+        w = build_world(ds, 0.05, seed=0, split=split)
+        assert list(w.index) == list(ds.split_index(split))
+        grids = [json.dumps(f, sort_keys=True) for f in w.factors]
+        assert len(set(grids)) == len(grids) and design not in grids  # each scenario its own grid, off the design
+        assert not set(grids) & test_grids  # and off every test grid
+        assert not np.array_equal(w.X, np.asarray(ds.X)[w.index])
+    # the training worlds' seeds never equal a test world's, whatever the seed, scenario and attempt
+    test_seeds = {tuple(world_entropy(s, "test", k, a)) for s in range(4) for k in range(12) for a in range(3)}
+    assert not test_seeds & {tuple(world_entropy(s, sp, k, a)) for s in range(4) for sp in ("train", "val")
+                             for k in range(12) for a in range(3)}
 
 
 def test_a_run_where_every_cell_fails_says_why_and_keeps_the_results(tmp_path, monkeypatch, capsys):

@@ -9,7 +9,9 @@ import pytest
 from dsebench.estimators import registry, window_kernel
 from dsebench.estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
 from dsebench.estimators.ensemble import Ensemble
+from dsebench.estimators.baselines import Mean
 from dsebench.estimators.kalman import EKF, UKF
+from dsebench.estimators.learning import budget_bound
 from dsebench.estimators.shred import SDN, SHRED, hold_fill, mean_l2rel, native_bf16, svd_rank
 from dsebench.estimators.testing import check_data, check_estimator, parametrize_with_checks
 
@@ -303,6 +305,34 @@ def test_shred_fit_details():
     assert _val_scores(est, d) == pytest.approx(tuple(h[best, [4, 5] if raw else [2, 3]]), rel=1e-4)
     # statistics come from the training split only
     np.testing.assert_allclose(est.x_mean_, d.train.X.reshape(-1, 177).mean(axis=0))
+
+
+def test_budget_bound_flags_a_fit_cut_short_and_not_one_stopped_early(tmp_path):
+    # the rule itself: at its cap with a new low in the last 10 % of epochs, and nothing else
+    falling = np.linspace(2.0, 1.0, 20)
+    assert budget_bound(falling, cap=20, stopped_early=False)
+    assert not budget_bound(falling, cap=40, stopped_early=False)  # under its cap: early stopping ended it
+    assert not budget_bound(falling, cap=20, stopped_early=True)
+    flat_tail = np.r_[falling[:17], [1.2, 1.3, 1.25]]  # the low came before the last 2 epochs
+    assert not budget_bound(flat_tail, cap=20, stopped_early=False)
+    assert not budget_bound(np.full(5, np.nan), cap=5, stopped_early=False)  # no validation: not judged
+    d = check_data()
+    short = SDN(epochs=4, window_fraction=0.5, val_windows=0, train_precision="fp32").fit(
+        d.problem, d.train, d.val, seed=0)
+    early = SDN(epochs=60, patience=2, lr=1e-2, ema_decay=0.0, window_fraction=0.5, val_windows=0,
+                train_precision="fp32").fit(d.problem, d.train, d.val, seed=0)
+    for est, bound in ((short, True), (early, False)):
+        curve, info = est.learning_curve(), est.fit_info()
+        assert curve.budget_bound is bound and info["budget_bound"] is bound
+        assert info["stopped_early"] is (not bound) and info["epochs_run"] == len(curve.epoch)
+        assert np.all(np.diff(curve.cpu_s) > 0) and info["fit_cpu_s"] == curve.cpu_s[-1] > 0
+        np.testing.assert_array_equal(curve.val_loss, est.history_[:, 2])
+    assert len(early.history_) < 60 and early.fit_info()["epochs_cap"] == 60
+    early.save(tmp_path / "early")  # the curve and the stopping reason survive a save
+    again = Estimator.load(tmp_path / "early", None)
+    assert again.fit_info() == early.fit_info()
+    np.testing.assert_array_equal(again.learning_curve().cpu_s, early.learning_curve().cpu_s)
+    assert Mean().fit(d.problem, d.train).learning_curve() is None  # nothing trains in epochs
 
 
 def test_window_kernel_tanh_is_within_a_few_float32_ulp():
