@@ -373,14 +373,19 @@ def search_table(df: pd.DataFrame) -> str | None:
                                                            sort=False):
         r = part.iloc[0]
         cpu = r.get("search_cpu_s")
+        budget = r.get("search_budget_cpu_s")
         rank = r.get("svd_rank")
         noise_s = model or f"α={noise:g}"
+        spent = "–" if cpu is None or not np.isfinite(cpu) else f"{cpu / 60:.1f}"
+        exhausted = r.get("search_budget_exhausted")
+        if spent != "–" and isinstance(exhausted, (bool, np.bool_)) and exhausted:
+            spent += " (budget spent)"
         rows.append([est, lay, noise_s + (f", seed {seed}" if seed else ""), r["selected_params"],
                      "–" if rank is None or not np.isfinite(rank) else int(rank),
-                     "–" if cpu is None or not np.isfinite(cpu) else f"{cpu / 60:.1f}"])
+                     "none" if budget is None or not np.isfinite(budget) else f"{budget / 60:.1f}", spent])
     rows.sort(key=lambda x: (x[0], order.index(x[1])))
     return tabulate(rows, headers=["estimator", "layout", "noise", "chosen on validation", "SVD rank",
-                                   "search [CPU min]"], tablefmt="github")
+                                   "budget [CPU min]", "search [CPU min]"], tablefmt="github")
 
 
 BUDGET_MARK = "†"

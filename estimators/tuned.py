@@ -10,10 +10,17 @@ learning-rate schedule: :meth:`dsebench.estimators.shred.SHRED.start_training`) 
 stopped, which gives exactly the fit a fresh run to that rung would; others are refitted with
 the rung's value. A candidate that early stopping ended stays at its score.
 
+With ``cpu_minutes`` the search has a CPU budget (process time, all threads): once it is spent,
+no further candidate or rung is trained, and the winner is the best of the candidates that
+reached the deepest rung reached (their scores compare: the same budget each). A candidate's
+training in progress is finished, so the spend passes the budget by at most one candidate's rung.
+The same budget for every learned estimator's search (SHRED, SDN, linear) makes their searches
+equal in cost, whatever their grids.
+
 The score is the benchmark's mean l2,rel on validation windows (physical units, so candidates of
 different SVD ranks compare fairly). No test data is seen. ``search_`` records every evaluation;
 ``best_params_`` the winner's configuration; ``search_cpu_s_`` the search's CPU time (process
-time, all threads), its cost.
+time, all threads), its cost; ``budget_exhausted_`` whether the CPU budget cut it short.
 """
 
 from __future__ import annotations
@@ -36,16 +43,18 @@ class Tuned(Estimator):
 
     ``estimator``: an unfitted estimator (its other hyperparameters are kept); ``grid``:
     {hyperparameter: [values]}; ``budget``: None, or {hyperparameter: increasing rungs} searched
-    by successive halving; ``keep``: the share of candidates that goes on to the next rung.
+    by successive halving; ``keep``: the share of candidates that goes on to the next rung;
+    ``cpu_minutes``: None (no limit) or the search's CPU budget [min].
     """
 
     name = "tuned"
 
-    def __init__(self, estimator=None, grid=None, budget=None, keep=0.5):
+    def __init__(self, estimator=None, grid=None, budget=None, keep=0.5, cpu_minutes=None):
         self.estimator = estimator
         self.grid = grid
         self.budget = budget
         self.keep = keep
+        self.cpu_minutes = cpu_minutes
 
     @property
     def needs(self):
@@ -99,6 +108,9 @@ class Tuned(Estimator):
                                                       f"numbers, not {rungs!r}")
         if not isinstance(self.keep, (int, float)) or isinstance(self.keep, bool) or not 0 < self.keep <= 1:
             raise InvalidParameter("keep", f"Tuned: keep must be a share in (0, 1], not {self.keep!r}")
+        cpu = self.cpu_minutes
+        if cpu is not None and (not isinstance(cpu, (int, float)) or isinstance(cpu, bool) or not cpu > 0):
+            raise InvalidParameter("cpu_minutes", f"Tuned: cpu_minutes must be None or a number > 0, not {cpu!r}")
         name, rungs = self._budget()
         for cfg in self.candidates():  # every candidate's values are valid (eta in (0, 1], ...)
             for rung in rungs:
@@ -115,15 +127,30 @@ class Tuned(Estimator):
         if val is None:
             raise DsebenchError("Tuned selects on the validation split: fit(problem, train, val) needs val")
         cpu0 = time.process_time()
+        limit = np.inf if self.cpu_minutes is None else 60.0 * float(self.cpu_minutes)
         name, rungs = self._budget()
-        alive = [{"params": cfg, "est": None, "score": np.inf, "stopped": False} for cfg in self.candidates()]
+        alive = [{"params": cfg, "est": None, "score": np.inf, "stopped": False, "rung": -1}
+                 for cfg in self.candidates()]
         search = []
+        exhausted = False
         for r, rung in enumerate(rungs):
             for c in alive:
+                if time.process_time() - cpu0 >= limit:
+                    exhausted = True  # the budget is spent: the candidates at the deepest rung reached compete
+                    break
                 params = {**c["params"], **({name: rung} if name else {})}
                 c["score"], c["stopped"], c["est"] = self._train(c, params, problem, train, val, seed, name, rung)
-                c["reached"] = params
-                search.append({"params": params, "val_l2rel": float(c["score"])})
+                c["reached"], c["rung"] = params, r
+                search.append({"params": params, "val_l2rel": float(c["score"]),
+                               "cpu_s": time.process_time() - cpu0})
+            if exhausted:
+                deepest = max(c["rung"] for c in alive)  # >= 0: the first candidate always trains
+                cut = [c for c in alive if c["rung"] < deepest]
+                alive = [c for c in alive if c["rung"] == deepest]
+                for c in cut:
+                    if isinstance(c["est"], Resumable):
+                        c["est"].abandon_training()
+                break
             if r < len(rungs) - 1:  # successive halving: the better share goes on
                 alive.sort(key=lambda c: c["score"])
                 n_keep = max(1, math.ceil(self.keep * len(alive)))
@@ -142,6 +169,7 @@ class Tuned(Estimator):
         self.best_params_ = dict(best["reached"])
         self.search_ = search
         self.search_cpu_s_ = time.process_time() - cpu0
+        self.budget_exhausted_ = exhausted
 
     def _train(self, c, params, problem, train, val, seed, name, rung):
         """(validation score, stopped, estimator) of candidate ``c`` trained to ``params``."""
@@ -192,15 +220,19 @@ class Tuned(Estimator):
 
     def fit_info(self):
         return {**self.best_.fit_info(), "selected_params": json.dumps(self.best_params_, sort_keys=True),
-                "search_cpu_s": float(self.search_cpu_s_), "search_evaluations": len(self.search_)}
+                "search_cpu_s": float(self.search_cpu_s_), "search_evaluations": len(self.search_),
+                "search_budget_cpu_s": np.nan if self.cpu_minutes is None else 60.0 * float(self.cpu_minutes),
+                "search_budget_exhausted": bool(self.budget_exhausted_)}
 
     # ---- persistence ----------------------------------------------------------------------------------
     def _save_extra(self, directory):
         self.best_.save(directory / "best")
         (directory / "search.json").write_text(json.dumps({"best_params": self.best_params_, "search": self.search_,
-                                                           "search_cpu_s": self.search_cpu_s_}, indent=1))
+                                                           "search_cpu_s": self.search_cpu_s_,
+                                                           "budget_exhausted": self.budget_exhausted_}, indent=1))
 
     def _restore(self, arrays, directory):
         self.best_ = Estimator.load(directory / "best", self.problem_.grid)
         meta = json.loads((directory / "search.json").read_text())
         self.best_params_, self.search_, self.search_cpu_s_ = meta["best_params"], meta["search"], meta["search_cpu_s"]
+        self.budget_exhausted_ = bool(meta.get("budget_exhausted", False))

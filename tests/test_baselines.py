@@ -155,13 +155,46 @@ def test_a_search_without_a_budget_fits_every_candidate():
     assert t.search_[int(np.argmin([s["val_l2rel"] for s in t.search_]))]["params"] == t.best_params_
 
 
+def test_a_cpu_budget_stops_the_search_and_compares_only_the_deepest_rung(monkeypatch):
+    import types
+
+    import dsebench.estimators.tuned as tuned
+
+    clock = {"t": 0.0}  # every candidate's rung costs one CPU minute on this clock
+    monkeypatch.setattr(tuned, "time", types.SimpleNamespace(process_time=lambda: clock["t"]))
+    real = Tuned._train
+
+    def train(self, *args):
+        clock["t"] += 60.0
+        return real(self, *args)
+
+    monkeypatch.setattr(Tuned, "_train", train)
+    d = check_data()
+    t = Tuned(Linear(), grid={"lags": [1, 5], "stride": [1, 2]}, cpu_minutes=2.5).fit(d.problem, d.train, d.val)
+    assert len(t.search_) == 3 and t.budget_exhausted_  # the third fit passed 2.5 minutes: no fourth
+    assert t.best_params_ == min(t.search_, key=lambda s: s["val_l2rel"])["params"]
+    info = t.fit_info()
+    assert info["search_budget_cpu_s"] == 150.0 and info["search_budget_exhausted"] and info["search_cpu_s"] == 180.0
+    clock["t"] = 0.0
+    halving = Tuned(SDN(**SMALL), grid={"energy": [0.99, 0.999, 0.9999, 1.0]}, budget={"epochs": [1, 2, 3]},
+                    cpu_minutes=5).fit(d.problem, d.train, d.val, seed=2)
+    # 4 candidates at 1 epoch, then the budget allows one at 2 epochs: it alone is at the deepest rung
+    assert [s["params"]["epochs"] for s in halving.search_] == [1, 1, 1, 1, 2]
+    assert halving.best_params_ == halving.search_[-1]["params"] and halving.budget_exhausted_
+    clock["t"] = 0.0
+    free = Tuned(Linear(), grid={"lags": [1, 5]}).fit(d.problem, d.train, d.val)
+    assert not free.budget_exhausted_ and np.isnan(free.fit_info()["search_budget_cpu_s"])
+
+
 def test_a_search_needs_validation_data_and_valid_candidates():
     d = check_data()
     with pytest.raises(DsebenchError, match="needs val"):
         Tuned(Linear(), grid={"lags": [1, 5]}).fit(d.problem, d.train, None)
     for bad, param in ((dict(grid={"energy": [0.99, 2.0]}), "grid.energy"), (dict(grid={"nope": [1]}), "grid.nope"),
                        (dict(grid={"energy": [0.9]}, budget={"epochs": [3, 1]}), "budget.epochs"),
-                       (dict(grid={"energy": [0.9]}, keep=0), "keep"), (dict(grid={}), "grid")):
+                       (dict(grid={"energy": [0.9]}, keep=0), "keep"), (dict(grid={}), "grid"),
+                       (dict(grid={"energy": [0.9]}, cpu_minutes=0), "cpu_minutes"),
+                       (dict(grid={"energy": [0.9]}, cpu_minutes="10"), "cpu_minutes")):
         with pytest.raises(InvalidParameter) as exc:
             Tuned(SHRED(), **bad).check_params()
         assert exc.value.param == param

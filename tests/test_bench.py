@@ -53,7 +53,7 @@ def test_shipped_suites_load():
     assert {"smoke", "paper-pmu-count", "paper-placement", "paper-noise", "full"} <= names
     for n in names:
         assert load_suite(n).cells()
-    assert len(load_suite("paper-pmu-count").cells()) == 72  # 9 estimators (2 baselines, 2 searches) x A1..A8
+    assert len(load_suite("paper-pmu-count").cells()) == 80  # 10 estimators (2 baselines, 3 searches) x A1..A8
     for n in names:  # every shipped suite carries the baselines
         assert {"mean", "linear"} <= {e.name for e in load_suite(n).estimators}, n
 
@@ -259,6 +259,10 @@ def test_randomised_training_designs(tmp_path, capsys):
     plain, m0 = (load_suite(str(zero)).cells()[i] for i in (0, 1))
     assert plain.key("h", "v") == m0.key("h", "v") and plain.fit_key("h", "v") == m0.fit_key("h", "v")
     suite.write_text(RANDOMISED)
+    ds = runner.dataset_for(load_suite(str(suite)).dataset)
+    assert isinstance(ds, Dataset)
+    for split in ("train", "val"):  # what the run builds before its cells, here on both cores
+        build_world(ds, 0.05, seed=0, split=split, n_jobs=2)
     out = tmp_path / "res"
     assert main(["run", str(suite), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json"]) == 0
     capsys.readouterr()
@@ -266,8 +270,6 @@ def test_randomised_training_designs(tmp_path, capsys):
     rnd = df.loc["SDN (randomised 5 %)"]
     assert rnd["train_mismatch"] == 0.05 and rnd["fit_key"] != df.loc["SDN", "fit_key"]
     assert rnd["l2rel"] != df.loc["SDN", "l2rel"]  # other training data, another fit
-    ds = runner.dataset_for(load_suite(str(suite)).dataset)
-    assert isinstance(ds, Dataset)
     test = build_world(ds, 0.05, seed=0, split="test")  # built by the run: loaded, not simulated
     test_grids = {json.dumps(f, sort_keys=True) for f in test.factors}
     design = json.dumps(draw_factors(load_case("ieee39"), 0.0, [0]), sort_keys=True)  # every factor 1
@@ -342,9 +344,9 @@ def test_only_selects_cells(tmp_path):
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
-    local = runner.run_suite(suite, tmp_path / "local", only="estimator=SDN", progress=False)
-    dask = runner.run_suite(suite, tmp_path / "dask", only="estimator=SDN", executor="dask", jobs=1,
-                            progress=False)
+    only = "estimator=SDN,layout=A8"  # one fit, scored in both worlds
+    local = runner.run_suite(suite, tmp_path / "local", only=only, progress=False)
+    dask = runner.run_suite(suite, tmp_path / "dask", only=only, executor="dask", jobs=1, progress=False)
     cols = ["estimator", "layout", "l2rel", "l2rel_dx", "l2rel_V", "l2rel_theta"]
     pd.testing.assert_frame_equal(local[cols].reset_index(drop=True), dask[cols].reset_index(drop=True))
 

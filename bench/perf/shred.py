@@ -3,6 +3,8 @@
     python bench/perf/shred.py                      # every case below, SHRED and SDN
     python bench/perf/shred.py --only A5,A8 --estimators shred --epochs 30
     python bench/perf/shred.py --latency-only
+    python bench/perf/shred.py --only A1,A8 --estimators shred --epochs 600 --patience 10 --no-latency \
+        --curves bench/perf/results/curves        # converged fits, their learning curves kept
 
 Trains on the train split (early stopping on val) of the 680-scenario dataset (built or
 reused from the cache), scores the test split with dsebench.bench.metrics, and prints mean l2,rel [%]
@@ -47,7 +49,7 @@ def _data(case, seed=0):
     return problem, {s: Trajectories(Z[i], X[i]) for s, i in parts.items()}, list(ds.variables["kind"])
 
 
-def run_case(case, estimator, params, seed):
+def run_case(case, estimator, params, seed, curves=None, chunk=0):
     import torch
 
     from dsebench.bench.metrics import summary
@@ -57,13 +59,31 @@ def run_case(case, estimator, params, seed):
     problem, data, kinds = _data(case, seed)
     est = make_estimator(estimator, **params)
     t0 = time.perf_counter()
-    est.fit(problem, data["train"], data["val"], seed=seed)
+    if chunk and est.resumable():  # in stages (bit for bit one fit), printing the progress after each
+        est.start_training(problem, data["train"], data["val"], seed=seed)
+        for until in range(chunk, int(est.epochs) + chunk, chunk):
+            best = est.train_more(min(until, int(est.epochs)))
+            tr = est._training
+            print(f"  {case} {estimator}: epoch {tr.epoch}, best validation l2rel {best:.4f} %, "
+                  f"{tr.cpu_s / 60:.1f} CPU min", flush=True)
+            if est.training_stopped():
+                break
+        est.finish_training()
+    else:
+        est.fit(problem, data["train"], data["val"], seed=seed)
     fit_s = time.perf_counter() - t0
     X_hat = est.estimate_many(data["test"].Z)
     m = summary(data["test"].X, X_hat, problem.variables, kinds)
+    if curves:
+        os.makedirs(curves, exist_ok=True)
+        est.learning_curve().to_frame().to_csv(os.path.join(curves, f"{estimator}-{case}.csv"), index=False)
+    info = est.fit_info()
     return {"case": case, "estimator": estimator, "pmus": len(problem.layout), "l2rel": m["l2rel"],
             "l2rel_dx": m["l2rel_dx"], "paper": PAPER.get(case, np.nan), "fit_s": fit_s,
-            "epochs": len(est.history_), "rank": est.rank_, **{k: v for k, v in m.items() if k.startswith("l2rel_")}}
+            "fit_cpu_min": info["fit_cpu_s"] / 60, "epochs": len(est.history_), "selected_epoch": info["selected_epoch"],
+            "stopped_early": info["stopped_early"], "budget_bound": info["budget_bound"],
+            "val_l2rel_best": float(np.nanmin(est.learning_curve().val_error)),
+            "rank": est.rank_, **{k: v for k, v in m.items() if k.startswith("l2rel_")}}
 
 
 def latency(case="A5", steps=3000, repeats=5):
@@ -132,34 +152,49 @@ def main():
     ap.add_argument("-j", "--jobs", type=int, default=max(1, (os.cpu_count() or 2) // 1))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="bench/perf/results/shred_accuracy.csv")
+    ap.add_argument("--patience", type=int, default=None)
+    ap.add_argument("--batch-size", type=int, default=None)
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--curves", default=None, help="a folder for each fit's learning curve (CSV)")
+    ap.add_argument("--progress", type=int, default=0, metavar="N",
+                    help="train in stages of N epochs and print the progress after each (the same fit)")
     ap.add_argument("--latency-only", action="store_true")
+    ap.add_argument("--no-latency", action="store_true", help="skip the streaming-latency measurement")
     args = ap.parse_args()
 
-    runs, torch_ms = latency()
-    p50, p99 = min(runs)
-    print(f"SHRED streaming step (A5, L=35, one CPU core): p50 {p50:.3f} ms, p99 {p99:.3f} ms in the quietest "
-          f"of {len(runs)} runs (p50 of each: {', '.join(f'{r[0]:.3f}' for r in runs)}) "
-          f"(target 0.25 ms; the paper: 1.3 ms on an NVIDIA T600)")
-    print(f"  the same window through the torch module: p50 {torch_ms:.3f} ms, {torch_ms / p50:.1f}x the step")
+    if not args.no_latency:
+        _print_latency()
     if args.latency_only:
         return
     params = {"threads": args.threads}
-    if args.epochs:
-        params["epochs"] = args.epochs
-    if args.window_fraction:
-        params["window_fraction"] = args.window_fraction
-    jobs = [(c, e, dict(params), args.seed) for c in args.only.split(",") for e in args.estimators.split(",")]
+    for name in ("epochs", "window_fraction", "patience", "batch_size", "lr"):
+        if getattr(args, name):
+            params[name] = getattr(args, name)
+    jobs = [(c, e, dict(params), args.seed, args.curves, args.progress) for c in args.only.split(",")
+            for e in args.estimators.split(",")]
     _data(jobs[0][0])  # build the dataset once before the workers start
     rows = []
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         for row in pool.map(run_case, *zip(*jobs)):
             rows.append(row)
             print(f"{row['case']:10s} {row['estimator']:6s} l2rel {row['l2rel']:6.3f} % (paper {row['paper']:.3f}) "
-                  f"dx {row['l2rel_dx']:7.2f} %  fit {row['fit_s']:6.1f} s  epochs {row['epochs']}", flush=True)
+                  f"dx {row['l2rel_dx']:7.2f} %  fit {row['fit_s']:6.1f} s ({row['fit_cpu_min']:.1f} CPU min)  "
+                  f"epochs {row['epochs']} ({'early stopping' if row['stopped_early'] else 'cap'}"
+                  f"{', budget-bound' if row['budget_bound'] else ''}; kept {row['selected_epoch'] + 1})", flush=True)
     df = pd.DataFrame(rows)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     df.to_csv(args.out, index=False)
-    print(df[["case", "estimator", "pmus", "l2rel", "paper", "l2rel_dx", "fit_s"]].to_string(index=False))
+    print(df[["case", "estimator", "pmus", "l2rel", "paper", "l2rel_dx", "fit_s", "fit_cpu_min", "epochs",
+              "stopped_early"]].to_string(index=False))
+
+
+def _print_latency():
+    runs, torch_ms = latency()
+    p50, p99 = min(runs)
+    print(f"SHRED streaming step (A5, L=35, one CPU core): p50 {p50:.3f} ms, p99 {p99:.3f} ms in the quietest "
+          f"of {len(runs)} runs (p50 of each: {', '.join(f'{r[0]:.3f}' for r in runs)}) "
+          f"(target 0.25 ms; the paper: 1.3 ms on an NVIDIA T600)")
+    print(f"  the same window through the torch module: p50 {torch_ms:.3f} ms, {torch_ms / p50:.1f}x the step")
 
 
 if __name__ == "__main__":
