@@ -133,7 +133,8 @@ class SHRED(Estimator, Resumable):
 
     Parameters (all stored as given): ``lags`` L; ``hidden_size``, ``num_layers`` of the LSTM;
     ``decoder_sizes`` and ``dropout`` of the MLP; ``energy`` eta of the SVD truncation; ``epochs``
-    (maximum), ``patience`` (early stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
+    (the cap: 1000 by default, so that early stopping, not the cap, ends a fit on the paper
+    dataset; the paper's 45 epochs left the validation loss falling), ``patience`` (early stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
     ``window_fraction``: share of all training windows drawn each epoch; ``val_windows``: how
     many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
@@ -159,7 +160,7 @@ class SHRED(Estimator, Resumable):
     recurrent = True
 
     def __init__(self, lags=35, hidden_size=64, num_layers=2, decoder_sizes=(350, 400), dropout=0.1, energy=0.99,
-                 epochs=45, patience=10, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
+                 epochs=1000, patience=10, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
                  val_windows=8192, lr_schedule="constant", train_precision="auto", ema_decay=0.995,
                  select_on="l2rel", device="auto", threads=None):
         self.lags = lags
