@@ -389,8 +389,8 @@ def search_table(df: pd.DataFrame) -> str | None:
 
 
 BUDGET_MARK = "†"
-BUDGET_NOTE = (f"{BUDGET_MARK} budget-bound fit: it ran to its epoch cap and its validation loss was still reaching new "
-               "lows in its last 10 % of epochs, so more training would probably lower its error "
+BUDGET_NOTE = (f"{BUDGET_MARK} budget-bound fit: it ran to its epoch cap and its validation loss was still reaching "
+               "new lows in its last 10 % of epochs, so more training would probably lower its error "
                "(`docs/estimators.md`, \"Learning curves\").")
 
 

@@ -134,7 +134,8 @@ class SHRED(Estimator, Resumable):
     Parameters (all stored as given): ``lags`` L; ``hidden_size``, ``num_layers`` of the LSTM;
     ``decoder_sizes`` and ``dropout`` of the MLP; ``energy`` eta of the SVD truncation; ``epochs``
     (the cap: 1000 by default, so that early stopping, not the cap, ends a fit on the paper
-    dataset; the paper's 45 epochs left the validation loss falling), ``patience`` (early stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
+    dataset; the paper's 45 epochs left the validation loss falling), ``patience`` (early
+    stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
     ``window_fraction``: share of all training windows drawn each epoch; ``val_windows``: how
     many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
@@ -307,8 +308,9 @@ class SHRED(Estimator, Resumable):
         with np.errstate(invalid="ignore"):
             error = np.fmin(h[:, 3], h[:, 5]) if len(h) else np.zeros(0)
         return LearningCurve(epoch=h[:, 0].astype(int), train_loss=h[:, 1], val_loss=h[:, 2], val_error=error,
-                             cpu_s=np.asarray(self.epoch_cpu_s_, dtype=float), selected_epoch=int(self.selected_["epoch"]),
-                             cap=int(self.epochs), stopped_early=bool(self.stopped_early_))
+                             cpu_s=np.asarray(self.epoch_cpu_s_, dtype=float),
+                             selected_epoch=int(self.selected_["epoch"]), cap=int(self.epochs),
+                             stopped_early=bool(self.stopped_early_))
 
     # ---- inference --------------------------------------------------------------------------------
     def _decode(self, coeffs: np.ndarray) -> np.ndarray:
