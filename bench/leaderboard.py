@@ -130,7 +130,7 @@ def row_kind(r) -> str:
     if name in BASELINES:
         return "baseline"
     uses_grid = r.get("uses_grid_model")
-    if uses_grid is None or (isinstance(uses_grid, float) and np.isnan(uses_grid)):
+    if _missing(uses_grid):
         uses_grid = name in GRID_MODEL_ESTIMATORS
     own_sim = str(r.get("simulator", "dsebench") or "dsebench") in ("dsebench", "nan")
     if bool(uses_grid) and own_sim and not float(r.get("mismatch", 0) or 0) \
@@ -414,13 +414,12 @@ def fits_table(df: pd.DataFrame) -> str | None:
         stopped = r.get("stopped_early")
         cpu = r.get("fit_cpu_s")
         search = r.get("search_cpu_s")
-        known = lambda v: v is not None and not (isinstance(v, float) and np.isnan(v))  # noqa: E731
         rows.append([r["estimator"], r["layout"], r["noise_model"] or f"α={r['noise']:g}",
-                     f"{int(r['epochs_run'])} / {int(cap)}" if known(cap) else f"{int(r['epochs_run'])}",
-                     ("early stopping" if bool(stopped) else "cap") if known(stopped) else "?",
-                     int(r["selected_epoch"]) + 1 if known(r.get("selected_epoch")) else "–",
-                     f"{cpu / 60:.1f}" if known(cpu) else "–",
-                     f"{search / 60:.1f}" if known(search) else "–",
+                     f"{int(r['epochs_run'])}" if _missing(cap) else f"{int(r['epochs_run'])} / {int(cap)}",
+                     "?" if _missing(stopped) else ("early stopping" if bool(stopped) else "cap"),
+                     "–" if _missing(r.get("selected_epoch")) else int(r["selected_epoch"]) + 1,
+                     "–" if _missing(cpu) else f"{cpu / 60:.1f}",
+                     "–" if _missing(search) else f"{search / 60:.1f}",
                      BUDGET_MARK + " yes" if _is_budget_bound(part) else "no"])
     rows.sort(key=lambda x: (x[0], order.index(x[1]), x[2]))
     return tabulate(rows, headers=["estimator", "layout", "noise", "epochs run / cap", "ended by", "epoch kept",
@@ -481,14 +480,19 @@ def failure_table(df: pd.DataFrame) -> str:
                                    "recovery median [s]", "recovered", "cell errors"], tablefmt="github")
 
 
+def _missing(v) -> bool:
+    """A value a results row does not have (None, or NaN where an older run lacks the column)."""
+    return v is None or (isinstance(v, float) and np.isnan(v))
+
+
 def _seconds(v) -> str:
-    if v is None or (isinstance(v, float) and np.isnan(v)):
+    if _missing(v):
         return "–"
     return "never" if np.isinf(v) else f"{v:.2f}"
 
 
 def _share(v) -> str:
-    return "–" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{100 * v:.0f} %"
+    return "–" if _missing(v) else f"{100 * v:.0f} %"
 
 
 def observability_table(df: pd.DataFrame) -> str | None:

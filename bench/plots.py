@@ -205,9 +205,9 @@ def learning_curves(curves: pd.DataFrame | None, path: Path) -> Path | None:
     several_noises = curves.groupby("estimator")[["noise", "noise_model"]].nunique(dropna=False).max().max() > 1
     for (ax_e, ax_t), est in zip(axes, ests):
         part = curves[curves["estimator"] == est]
-        keys = sorted(dict.fromkeys(part["fit_key"]), key=lambda k: _layout_order(part["layout"]).index(
-            part.loc[part["fit_key"] == k, "layout"].iloc[0]))
-        for key in keys:
+        layout_of = part.groupby("fit_key", sort=False)["layout"].first()
+        order = _layout_order(layout_of)
+        for key in sorted(layout_of.index, key=lambda k: order.index(layout_of[k])):
             c = part[part["fit_key"] == key]
             r = c.iloc[0]
             label = str(r["layout"]) + (f", {r['noise_model'] or f'α={r.noise:g}'}" if several_noises else "")

@@ -64,17 +64,24 @@ def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_n
     The measurements are drawn over the whole dataset with the test rows replaced by the world's,
     so that at mismatch 0 every scenario gets exactly the noise it always had, and in any world
     the noise of a scenario does not depend on which world it is."""
+    X_test, world, ok = _world_rows(ds, simulator, mismatch, seed, test_idx, progress)
+    Z = measured_with(ds, [(np.asarray(test_idx)[ok], X_test[ok])], buses, pmu, seed, f_nominal_hz)
+    return X_test, Z[test_idx], world, ok
+
+
+def measured_with(ds, replaced, buses, pmu, seed: int, f_nominal_hz: float) -> np.ndarray:
+    """PMU measurements of every scenario of ``ds``, with the rows of each (rows, X) of ``replaced``
+    taken from X (a world's trajectories) instead of the dataset. The noise is drawn over the whole
+    dataset, so a scenario gets the noise it always has whichever grid it ran on."""
     from dsebench.grid_models.pmu import measure, pmu_columns
 
-    X_all = np.asarray(ds.X)
-    X_test, world, ok = _world_rows(ds, simulator, mismatch, seed, test_idx, progress)
     cols = pmu_columns(ds.variable_names, buses)
-    sub = np.asarray(X_all[:, :, cols])  # only the PMU channels of every scenario: the noise draws' shape
-    rows = np.asarray(test_idx)[ok]
-    sub[rows] = X_test[ok][:, :, cols]
-    names = [ds.variable_names[c] for c in cols]
-    Z, _ = measure(sub, names, buses, pmu, seed=seed, dataset_rate=ds.rate, f_nominal_hz=f_nominal_hz)
-    return X_test, Z[test_idx], world, ok
+    sub = np.asarray(ds.X)[:, :, cols]  # only the PMU channels of every scenario (a copy): the noise draws' shape
+    for rows, X in replaced:
+        sub[rows] = X[:, :, cols]
+    Z, _ = measure(sub, [ds.variable_names[c] for c in cols], buses, pmu, seed=seed, dataset_rate=ds.rate,
+                   f_nominal_hz=f_nominal_hz)
+    return Z
 
 
 _WORLDS: dict = {}
@@ -214,22 +221,17 @@ def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch
     designs): the training and validation scenarios' rows come from the worlds of those splits at
     that mismatch, each scenario on its own drawn grid (:func:`dsebench.grid_models.worlds.world_entropy`:
     their seeds never meet a test world's); the test rows stay the dataset's, and no fit uses them.
-    The measurements are drawn over all rows as :func:`world_test_data` draws them, so a scenario
-    gets the same noise whichever grid it ran on."""
+    The measurements are drawn as :func:`world_test_data` draws them (:func:`measured_with`)."""
     if not train_mismatch:
         Z, _ = ds.measurements(buses, pmu, seed=seed, f_nominal_hz=f_nominal_hz)
         return Z, np.asarray(ds.X, dtype=np.float64)
-    from dsebench.grid_models.pmu import measure, pmu_columns
     from dsebench.grid_models.worlds import build_world
 
+    worlds = [build_world(ds, float(train_mismatch), seed=int(seed), split=split) for split in ("train", "val")]
     X = np.array(ds.X, dtype=np.float64)
-    for split in ("train", "val"):
-        world = build_world(ds, float(train_mismatch), seed=int(seed), split=split)
-        X[world.index] = world.X
-    cols = pmu_columns(ds.variable_names, buses)
-    Z, _ = measure(X[:, :, cols], [ds.variable_names[c] for c in cols], buses, pmu, seed=seed,
-                   dataset_rate=ds.rate, f_nominal_hz=f_nominal_hz)
-    return Z, X
+    for w in worlds:
+        X[w.index] = w.X
+    return measured_with(ds, [(w.index, w.X) for w in worlds], buses, pmu, seed, f_nominal_hz), X
 
 
 def _save_fit(est, fit_dir: Path, fit_s: float) -> None:
