@@ -7,6 +7,7 @@ tests, suites or leaderboards keeps every finished cell.
 
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import os
@@ -26,6 +27,89 @@ SOURCE_PACKAGES = ("grid_models", "estimators", "bench")
 SOURCE_EXCLUDE = ("bench/perf", "bench/leaderboard.py", "bench/plots.py", "bench/report.py", "bench/compare.py",
                   "bench/evidence.py", "bench/stats.py")
 CASE_DATA = "grid_models/cases"
+
+
+# where each of dsebench's subpackages lives in the tree (pyproject.toml's package-dir)
+_PACKAGE_DIRS = {"bench": "bench", "estimators": "estimators", "grid_models": "grid_models"}
+
+
+def _module_file(name: str) -> Path | None:
+    """The source file of module ``name`` if it is one of dsebench's in this tree, else None."""
+    parts = name.split(".")
+    if parts[0] != "dsebench":
+        return None
+    if len(parts) == 1:
+        base = ROOT / "dsebench"
+    elif parts[1] in _PACKAGE_DIRS:
+        base = ROOT.joinpath(_PACKAGE_DIRS[parts[1]], *parts[2:])
+    else:
+        return None
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+def _module_name(f: Path) -> str | None:
+    """The dsebench module name of source file ``f`` (None outside the packages)."""
+    try:
+        rel = f.resolve().relative_to(ROOT).with_suffix("").parts
+    except ValueError:
+        return None
+    top = {v: k for k, v in _PACKAGE_DIRS.items()}
+    if not rel or (rel[0] not in top and rel[0] != "dsebench"):
+        return None
+    parts = ["dsebench"] + ([top[rel[0]]] if rel[0] in top else []) + list(rel[1:])
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_closure(files) -> list[Path]:
+    """``files`` and every dsebench source file they import, at any depth and from any scope (an
+    import inside a function counts, as does each package ``__init__`` an import runs), sorted.
+
+    A static reading of the import statements: what a fit can run, so that a saved fit is kept
+    across changes to code it never imports (:func:`dsebench.bench.runner.fit_store_key`)."""
+    seen: set[Path] = set()
+    todo = [Path(f).resolve() for f in files]
+    while todo:
+        f = todo.pop()
+        if f in seen:
+            continue
+        seen.add(f)
+        here = _module_name(f)
+        package = (here if f.name == "__init__.py" else here.rpartition(".")[0]) if here else ""
+        names = []
+        for node in ast.walk(ast.parse(f.read_bytes(), filename=str(f))):
+            if isinstance(node, ast.Import):
+                names += [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    anchor = package.split(".")[:len(package.split(".")) - node.level + 1] if package else []
+                    base = ".".join(anchor + ([node.module] if node.module else []))
+                else:
+                    base = node.module or ""
+                names += [base] + [f"{base}.{a.name}" for a in node.names]  # a name may be a submodule
+        for name in names:
+            parts = name.split(".")
+            for i in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__ and a/b/__init__ first
+                target = _module_file(".".join(parts[:i]))
+                if target is not None and target.resolve() not in seen:
+                    todo.append(target.resolve())
+    return sorted(seen)
+
+
+def files_hash(files) -> str:
+    """sha256 (hex) over the paths (relative to the tree where inside it) and bytes of ``files``."""
+    h = hashlib.sha256()
+    for f in sorted(Path(p).resolve() for p in files):
+        try:
+            name = f.relative_to(ROOT).as_posix().encode("utf-8")
+        except ValueError:  # a plugin's own file, outside the tree
+            name = f.as_posix().encode("utf-8")
+        data = f.read_bytes()
+        h.update(len(name).to_bytes(8, "little") + name + len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()
 
 
 def _git(*args) -> str | None:

@@ -6,7 +6,8 @@ same metric code (:mod:`dsebench.bench.metrics`).
 
 Fit once, score in many worlds: cells that differ only in their world (mismatch, events) share
 one fit (:meth:`dsebench.bench.suite.Cell.fit_key`); the runner fits it once, saves it in
-``OUT/fits/<fit key>/`` (so that a later run that adds a world loads it) and scores it in each
+``OUT/fits/<store key>/`` (:func:`fit_store_key`: a later run that adds a world, or whose code
+changed only where the fit does not import, loads it) and scores it in each
 world: the test scenarios simulated on the perturbed grids of that mismatch
 (:mod:`dsebench.grid_models.worlds`, built once before the cells run), and what the estimator is told of
 each scenario's events (an :class:`dsebench.estimators.events.EventInfo` at the cell's level, never the
@@ -21,6 +22,7 @@ keeps every finished cell. A cell that raises is recorded with its error and the
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import shutil
@@ -193,25 +195,77 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
                  skip=est.skip_reason(problem))
     if state["skip"]:
         return state
-    fit_dir = out_dir / "fits" / fit_key
-    if (fit_dir / "estimator.json").exists():
-        try:
-            state["est"] = type(est).load(fit_dir, grid)  # (a class from a file is found by its own class)
-            state["fit_s"] = json.loads((fit_dir / "fit.json").read_text())["fit_s"]
-            return state
-        except Exception:  # an unreadable saved fit is refitted
-            shutil.rmtree(fit_dir, ignore_errors=True)
     Z, X = training_data(ds, buses, pmu, cell.seed, float(case.frequency_hz), cell.estimator.train_mismatch)
 
     def part(name):  # no events: a fit must not depend on the world it will be scored in
         idx = ds.split_index(name)
         return Trajectories(Z[idx], X[idx], None)
 
+    train, val = part("train"), part("val")
+    store = fit_store_key(cell, est, problem, train, val)
+    state["store"] = store
+    fit_dir = out_dir / "fits" / store
+    if (fit_dir / "estimator.json").exists():
+        try:
+            state["est"] = type(est).load(fit_dir, grid)  # (a class from a file is found by its own class)
+            saved = json.loads((fit_dir / "fit.json").read_text())
+            state["fit_s"], state["fit_code"] = saved["fit_s"], saved.get("code_version", "")
+            return state
+        except Exception:  # an unreadable saved fit is refitted
+            shutil.rmtree(fit_dir, ignore_errors=True)
     t0 = time.perf_counter()
-    est.fit(problem, part("train"), part("val"), seed=cell.seed)
-    state["fit_s"] = time.perf_counter() - t0
+    est.fit(problem, train, val, seed=cell.seed)
+    state["fit_s"], state["fit_code"] = time.perf_counter() - t0, code_version()
     _save_fit(est, fit_dir, state["fit_s"])
     return state
+
+
+def fit_store_key(cell: Cell, est, problem, train, val) -> str:
+    """Where a fit is saved, ``OUT/fits/KEY``: a hash of what the fit depends on, and of nothing else,
+    so that a saved fit outlives changes to code it does not run (a filter's, the scoring's).
+
+    It covers the estimator's name and hyperparameters (the cell's ``fit_key`` payload without the
+    code version); the source its classes import (:func:`import_closure` of the estimator's class
+    and of every estimator among its hyperparameters): their files under ``estimators/`` (and a
+    plugin's own file), and under ``grid_models/`` too, with the case data and the model kernel,
+    where the estimator is given the grid model; the problem (layout, channels, variables, frame
+    step, PMU errors); and the bytes of its training and validation data, so that any change to how
+    the data are simulated or measured gives a new key."""
+    from dsebench.estimators.base import GRID_MODEL
+
+    from .environment import CASE_DATA, ROOT, _model_kernel, files_hash, import_closure
+
+    files = import_closure(inspect.getsourcefile(c) for c in _estimator_classes(est))
+    given_grid = GRID_MODEL in est.needs
+    if given_grid:
+        files += [f for f in (ROOT / CASE_DATA).rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+    else:  # not given the grid: its fit sees the grid only through the data, hashed below
+        files = [f for f in files if not f.is_relative_to(ROOT / "grid_models")]
+    h = hashlib.sha256()
+    h.update(json.dumps({"estimator": cell.estimator.key(), "layout": cell.layout, "noise": cell.noise,
+                         "noise_model": cell.noise_model, "dropout": cell.dropout, "seed": cell.seed,
+                         "problem": [problem.layout, problem.channels, problem.variables, problem.units,
+                                     problem.dt, problem.noise_alpha, problem.dropout, problem.noise_model],
+                         "code": files_hash(files), "kernel": _model_kernel() if given_grid else ""},
+                        sort_keys=True, default=str).encode())
+    for part in (train, val):
+        for a in (part.Z, part.X):
+            a = np.ascontiguousarray(a)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(memoryview(a).cast("B"))
+    return h.hexdigest()[:20]
+
+
+def _estimator_classes(est):
+    """The classes of ``est`` and of every estimator among its hyperparameters (a search's
+    estimator, an ensemble's members), at any depth."""
+    from dsebench.estimators.base import Estimator
+
+    yield type(est)
+    for v in est.get_params().values():
+        for item in (v if isinstance(v, (list, tuple)) else [v]):
+            if isinstance(item, Estimator):
+                yield from _estimator_classes(item)
 
 
 def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch: float = 0.0):
@@ -240,7 +294,7 @@ def _save_fit(est, fit_dir: Path, fit_s: float) -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     try:
         est.save(tmp)
-        (tmp / "fit.json").write_text(json.dumps({"fit_s": fit_s}))
+        (tmp / "fit.json").write_text(json.dumps({"fit_s": fit_s, "code_version": code_version()}))
         shutil.rmtree(fit_dir, ignore_errors=True)
         os.replace(tmp, fit_dir)
     except OSError:
@@ -315,6 +369,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
             "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
+            "fit_store_key": st["store"], "fit_code_version": st["fit_code"],
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), **by_phase, "status_detail": ""}
 
 

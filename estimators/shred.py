@@ -47,6 +47,9 @@ from .window_kernel import WindowKernel
 
 _TORCH = None
 
+#: epochs without a lower validation loss after which training stops, where ``patience`` is None
+DEFAULT_PATIENCE = 10
+
 
 def _torch():
     """Import torch on first use: building a problem or listing estimators must not pay for it."""
@@ -135,7 +138,8 @@ class SHRED(Estimator, Resumable):
     ``decoder_sizes`` and ``dropout`` of the MLP; ``energy`` eta of the SVD truncation; ``epochs``
     (the cap: 1000 by default, so that early stopping, not the cap, ends a fit on the paper
     dataset; the paper's 45 epochs left the validation loss falling), ``patience`` (early
-    stopping), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
+    stopping: None for 10; a patience given above the cap is an error, since early stopping could
+    then never end a fit), ``batch_size``, ``lr``, ``weight_decay`` of AdamW;
     ``window_fraction``: share of all training windows drawn each epoch; ``val_windows``: how
     many validation windows score each epoch (0: all); ``lr_schedule``: "constant" or "cosine"
     (annealed to 0 over all steps); ``train_precision``: "auto" (bfloat16 autocast where the
@@ -161,7 +165,7 @@ class SHRED(Estimator, Resumable):
     recurrent = True
 
     def __init__(self, lags=35, hidden_size=64, num_layers=2, decoder_sizes=(350, 400), dropout=0.1, energy=0.99,
-                 epochs=1000, patience=10, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
+                 epochs=1000, patience=None, batch_size=256, lr=1e-3, weight_decay=0.0, window_fraction=0.08,
                  val_windows=8192, lr_schedule="constant", train_precision="auto", ema_decay=0.995,
                  select_on="l2rel", device="auto", threads=None):
         self.lags = lags
@@ -204,6 +208,10 @@ class SHRED(Estimator, Resumable):
         Xs = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_std_
         return (Xs @ self.basis_).astype(np.float32)  # (n, T, r)
 
+    @property
+    def _patience(self) -> int:
+        return DEFAULT_PATIENCE if self.patience is None else int(self.patience)
+
     def check_params(self):
         sizes = self.decoder_sizes
         check_rules(self, [
@@ -215,7 +223,8 @@ class SHRED(Estimator, Resumable):
             ("dropout", in_range(self.dropout, 0, 1, high_open=True), "a number in [0, 1)"),
             ("energy", in_range(self.energy, 0, 1, low_open=True), "a number in (0, 1]"),
             ("epochs", in_range(self.epochs, 1, integer=True), "an integer >= 1"),
-            ("patience", in_range(self.patience, 1, integer=True), "an integer >= 1"),
+            ("patience", self.patience is None or in_range(self.patience, 1, integer=True),
+             f"None ({DEFAULT_PATIENCE}) or an integer >= 1"),
             ("batch_size", in_range(self.batch_size, 1, integer=True), "an integer >= 1"),
             ("lr", in_range(self.lr, 0, low_open=True), "a number > 0"),
             ("weight_decay", in_range(self.weight_decay, 0), "a number >= 0"),
@@ -230,6 +239,12 @@ class SHRED(Estimator, Resumable):
              "'auto', 'cpu', 'cuda' or 'cuda:N'"),
             ("threads", self.threads is None or in_range(self.threads, 1, integer=True), "None or an integer >= 1"),
         ])
+        if self.patience is not None and self.patience > self.epochs:
+            # early stopping needs patience + 1 epochs to end a fit: under such a cap it never can, and
+            # every fit would end at the cap, budget-bound by construction
+            raise InvalidParameter("patience", (
+                f"{type(self).__name__}: patience = {self.patience} is above the cap epochs = {self.epochs}, so "
+                "early stopping could never end a fit; give epochs >= patience (or a smaller patience)"))
         if self.train_precision == "bf16":  # the device is asked only here: "auto" and "fp32" import no torch
             device = self._device()
             if not _native_bf16(device):
@@ -545,7 +560,7 @@ class _Training:
                 self.best_loss, self.bad_epochs = val_loss, 0
             else:
                 self.bad_epochs += 1
-                if self.bad_epochs >= est.patience:
+                if self.bad_epochs >= est._patience:
                     self.stopped = True
         self.rng_state = self._rng_state()
         self.seconds += time.perf_counter() - t0

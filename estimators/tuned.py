@@ -118,6 +118,14 @@ class Tuned(Estimator):
                 try:
                     e.check_params()
                 except InvalidParameter as exc:
+                    if exc.param != name and rung != rungs[-1] and self._staged(cfg, name):
+                        # a rung below, say, the patience is a stage of one run whose cap is the last
+                        # rung (_train), not a fit's cap: only the last rung must satisfy such rules
+                        try:
+                            self.estimator.clone().set_params(**cfg, **{name: rungs[-1]}).check_params()
+                            continue
+                        except InvalidParameter:
+                            pass
                     where = f"grid.{exc.param}" if exc.param in cfg else (f"budget.{exc.param}" if exc.param == name
                                                                           else f"estimator.params.{exc.param}")
                     raise InvalidParameter(where, f"Tuned: {exc}") from None
@@ -171,12 +179,15 @@ class Tuned(Estimator):
         self.search_cpu_s_ = time.process_time() - cpu0
         self.budget_exhausted_ = exhausted
 
+    def _staged(self, params, name) -> bool:
+        """Whether candidate ``params`` trains in stages, one run to the last rung (train_more)."""
+        return (name is not None and isinstance(self.estimator, Resumable) and name == self.estimator.budget_param
+                and self.estimator.clone().set_params(**params).resumable())
+
     def _train(self, c, params, problem, train, val, seed, name, rung):
         """(validation score, stopped, estimator) of candidate ``c`` trained to ``params``."""
         est = c["est"]
-        staged = (name is not None and isinstance(self.estimator, Resumable) and name == self.estimator.budget_param
-                  and self.estimator.clone().set_params(**params).resumable())
-        if staged:
+        if self._staged(params, name):
             if est is None:  # the run's total budget: the last rung (what a fresh fit would be given)
                 est = self.estimator.clone().set_params(**{**params, name: self._budget()[1][-1]})
                 est.start_training(problem, train, val, seed=seed)

@@ -16,7 +16,7 @@ from dsebench.estimators.testing import check_data, parametrize_with_checks
 from dsebench.estimators.tuned import Tuned
 from dsebench.grid_models.errors import DsebenchError
 
-SMALL = dict(window_fraction=0.3, patience=4, train_precision="fp32")
+SMALL = dict(window_fraction=0.3, train_precision="fp32")  # (patience None: 10, never reached in these few epochs)
 
 
 @parametrize_with_checks([Mean(), Linear(), Linear(lags=8, stride=3, energy=[0.99, 1.0], alpha=[0.0, 1e-3]),
@@ -194,10 +194,16 @@ def test_a_search_needs_validation_data_and_valid_candidates():
                        (dict(grid={"energy": [0.9]}, budget={"epochs": [3, 1]}), "budget.epochs"),
                        (dict(grid={"energy": [0.9]}, keep=0), "keep"), (dict(grid={}), "grid"),
                        (dict(grid={"energy": [0.9]}, cpu_minutes=0), "cpu_minutes"),
-                       (dict(grid={"energy": [0.9]}, cpu_minutes="10"), "cpu_minutes")):
+                       (dict(grid={"energy": [0.9]}, cpu_minutes="10"), "cpu_minutes"),
+                       # the search's cap is its last rung: below the patience, early stopping never ends it
+                       (dict(grid={"energy": [0.9]}, budget={"epochs": [2, 4]}), "estimator.params.patience")):
         with pytest.raises(InvalidParameter) as exc:
-            Tuned(SHRED(), **bad).check_params()
+            Tuned(SHRED(patience=6), **bad).check_params()
         assert exc.value.param == param
+    # a rung below the patience is a stage of the run to the last rung, not a cap
+    Tuned(SHRED(patience=6), grid={"energy": [0.9]}, budget={"epochs": [2, 6]}).check_params()
+    with pytest.raises(InvalidParameter, match="patience = 6 is above the cap epochs = 2"):
+        SHRED(epochs=2, patience=6).check_params()  # unless the estimator trains it in one fit
 
 
 def test_suite_names_a_bad_search_by_its_key(tmp_path):

@@ -88,6 +88,8 @@ def test_shipped_suites_load():
      "key 'estimators[0].params.lr_schedule': SDN: lr_schedule must be 'constant' or 'cosine', not 'linear'"),
     ("[dataset]\n[[estimators]]\nname='shred'\nparams={epochs=4.5}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.epochs': SHRED: epochs must be an integer >= 1, not 4.5"),
+    ("[dataset]\n[[estimators]]\nname='sdn'\nparams={epochs=5, patience=8}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.patience': SDN: patience = 8 is above the cap epochs = 5"),
     ("[dataset]\n[[estimators]]\nname='ukf'\nparams={alpha=0}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.alpha': UKF: alpha must be a number in (0, 1]"),
     ("[dataset]\n[[estimators]]\nname='ensemble'\nlayouts=['B1','B2']\nparams={members=[{name='sdn', "

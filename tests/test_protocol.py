@@ -220,6 +220,45 @@ def test_a_later_run_that_adds_a_world_reuses_the_saved_fits(tmp_path, monkeypat
     assert (old == first.set_index("estimator")["l2rel"]).all()
 
 
+def test_a_code_change_a_fit_does_not_import_keeps_its_saved_fit(tmp_path, monkeypatch):
+    suite = load_suite(str(_suite(tmp_path, "w1", "[0.0]", '["oracle"]')))
+    out = tmp_path / "out"
+    first = runner.run_suite(suite, out, progress=False)
+    first = first[first["estimator_name"] != "svd_floor"].set_index("estimator")
+    assert (first["fit_code_version"] == first["code_version"]).all()
+    real = runner.build_estimator
+
+    def unfittable(cell, case):
+        est = real(cell, case)
+        est._fit = lambda *a: pytest.fail("the saved fit must be loaded, not redone")
+        return est
+
+    # another source tree (say, the scoring changed): every cell reruns, on the fits already saved
+    monkeypatch.setattr(runner, "code_version", lambda: "0+src.elsewhere")
+    monkeypatch.setattr(runner, "build_estimator", unfittable)
+    runner._CACHE.clear()
+    again = runner.run_suite(suite, out, progress=False)
+    again = again[again["estimator_name"] != "svd_floor"].set_index("estimator")
+    assert (again["status"] == "ok").all() and (again["code_version"] == "0+src.elsewhere").all()
+    assert (again["fit_code_version"] == first["code_version"]).all()  # what made the fit, not what scored it
+    assert (again["l2rel"] == first["l2rel"]).all() and (again["fit_store_key"] == first["fit_store_key"]).all()
+    # a change to code the fit imports, or to one byte of its data, is another fit
+    from dsebench.bench import environment
+    from dsebench.estimators.base import Trajectories
+
+    ds = runner.dataset_for(suite.dataset)
+    cell = next(c for c in suite.cells() if c.estimator.label == "SDN")
+    st = runner._fit_now(cell, ds, "k", suite.evaluation, out, {})  # (loads the saved fit)
+    train = val = Trajectories(np.asarray(ds.X[:2]), np.asarray(ds.X[:2]), None)
+    key = runner.fit_store_key(cell, st["est"], st["problem"], train, val)
+    assert key == runner.fit_store_key(cell, st["est"], st["problem"], train, val)
+    changed = np.array(val.X, copy=True)
+    changed[0, 0, 0] += 1e-3
+    assert key != runner.fit_store_key(cell, st["est"], st["problem"], train, Trajectories(changed, val.X, None))
+    monkeypatch.setattr(environment, "files_hash", lambda files: "edited")
+    assert key != runner.fit_store_key(cell, st["est"], st["problem"], train, val)
+
+
 def test_a_commit_that_changes_no_code_keeps_every_finished_cell(tmp_path, monkeypatch):
     suite = _suite(tmp_path, "keep", "[0.0]", '["oracle"]')
     out = tmp_path / "out"

@@ -73,3 +73,19 @@ def test_new_renamed_and_removed_source_change_the_hash(tree):
     assert env.source_hash(tree) not in (before, added)  # the path counts, not only the bytes
     (tree / "estimators" / "extra2.py").unlink()
     assert env.source_hash(tree) == before
+
+
+def test_a_fit_hashes_the_code_it_imports_and_no_other():
+    from dsebench.estimators import kalman, shred, testing
+
+    def closure(module):
+        return {p.relative_to(REPO).as_posix() for p in env.import_closure([module.__file__])}
+
+    learned, filters = closure(shred), closure(kalman)
+    assert {"estimators/shred.py", "estimators/lagwindow.py", "estimators/base.py",
+            "estimators/__init__.py", "dsebench/__init__.py"} <= learned
+    assert "estimators/kalman.py" not in learned and not any(p.startswith("bench/") for p in learned)
+    assert {"estimators/kalman.py", "estimators/kalman_core.py"} <= filters and "estimators/shred.py" not in filters
+    assert "grid_models/simulate.py" in closure(testing)  # imported inside a function: it counts
+    a = env.files_hash(env.import_closure([shred.__file__]))
+    assert a == env.files_hash(sorted(env.import_closure([shred.__file__]), reverse=True))
