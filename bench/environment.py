@@ -65,11 +65,17 @@ def _module_name(f: Path) -> str | None:
 
 def import_closure(files) -> list[Path]:
     """``files`` and every dsebench source file they import, at any depth and from any scope (an
-    import inside a function counts, as does each package ``__init__`` an import runs), sorted.
+    import inside a function counts), sorted.
 
     A static reading of the import statements: what a fit can run, so that a saved fit is kept
-    across changes to code it never imports (:func:`dsebench.bench.runner.fit_store_key`)."""
+    across changes to code it never imports (:func:`dsebench.bench.runner.fit_store_key`). A
+    module's file is followed into its own imports. The package ``__init__`` files that an import
+    runs on the way (``dsebench/__init__.py`` and ``estimators/__init__.py`` for
+    ``from .base import x`` in ``estimators/``) are in the list but not followed: what they import
+    (the registry, the contract checks) defines names the importing module does not use, and
+    following them would tie every fit to every estimator."""
     seen: set[Path] = set()
+    shallow: set[Path] = set()
     todo = [Path(f).resolve() for f in files]
     while todo:
         f = todo.pop()
@@ -78,24 +84,28 @@ def import_closure(files) -> list[Path]:
         seen.add(f)
         here = _module_name(f)
         package = (here if f.name == "__init__.py" else here.rpartition(".")[0]) if here else ""
-        names = []
+        targets = []  # the modules an import statement names (not the packages on the way)
         for node in ast.walk(ast.parse(f.read_bytes(), filename=str(f))):
             if isinstance(node, ast.Import):
-                names += [a.name for a in node.names]
+                targets += [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
                 if node.level:
                     anchor = package.split(".")[:len(package.split(".")) - node.level + 1] if package else []
                     base = ".".join(anchor + ([node.module] if node.module else []))
                 else:
                     base = node.module or ""
-                names += [base] + [f"{base}.{a.name}" for a in node.names]  # a name may be a submodule
-        for name in names:
+                for a in node.names:  # "from p import m": m is a submodule, or a name p defines
+                    targets.append(f"{base}.{a.name}" if _module_file(f"{base}.{a.name}") else base)
+        for name in targets:
             parts = name.split(".")
-            for i in range(1, len(parts) + 1):  # importing a.b.c runs a/__init__ and a/b/__init__ first
-                target = _module_file(".".join(parts[:i]))
-                if target is not None and target.resolve() not in seen:
-                    todo.append(target.resolve())
-    return sorted(seen)
+            for i in range(1, len(parts)):  # importing a.b.c runs a/__init__ and a/b/__init__ first
+                init = _module_file(".".join(parts[:i]))
+                if init is not None:
+                    shallow.add(init.resolve())
+            target = _module_file(name)
+            if target is not None and target.resolve() not in seen:
+                todo.append(target.resolve())
+    return sorted(seen | shallow)
 
 
 def files_hash(files) -> str:

@@ -375,6 +375,20 @@ def _check_params_table(path, where, table, params, known, sources) -> str:
         if inner["name"] in ("tuned", "ensemble"):
             _fail(path, f"{where_inner}.name", f"a search over {inner['name']!r} is not supported")
         inner["name"] = _check_params_table(path, where_inner, inner, inner.get("params", {}), known, sources)
+    if name == "residual":
+        for part in ("base", "correction"):
+            inner = params.get(part)
+            if inner is None:
+                continue
+            where_inner = f"{where}.params.{part}"
+            if not isinstance(inner, dict):
+                _fail(path, where_inner, "must be a table {name, params}")
+            _check_keys(path, where_inner, inner, {"name", "params"})
+            if "name" not in inner:
+                _fail(path, f"{where_inner}.name", "missing")
+            if inner["name"] in ("tuned", "ensemble", "residual"):
+                _fail(path, f"{where_inner}.name", f"a residual over {inner['name']!r} is not supported")
+            inner["name"] = _check_params_table(path, where_inner, inner, inner.get("params", {}), known, sources)
     return target
 
 
@@ -431,4 +445,12 @@ def build_estimator(cell: Cell, case):
         if not isinstance(inner, dict) or "name" not in inner:
             raise DsebenchError(f"tuned {spec.label!r}: params.estimator must be a table {{name, params}}")
         return make_estimator("tuned", estimator=make_estimator(inner["name"], **inner.get("params", {})), **params)
+    if spec.name == "residual":
+        for part in ("base", "correction"):
+            inner = params.get(part)
+            if inner is None:
+                continue
+            if not isinstance(inner, dict) or "name" not in inner:
+                raise DsebenchError(f"residual {spec.label!r}: params.{part} must be a table {{name, params}}")
+            params[part] = make_estimator(inner["name"], **inner.get("params", {}))
     return make_estimator(spec.target or spec.name, **params)

@@ -38,6 +38,7 @@ BUILTINS = {
     "mean": "dsebench.estimators.baselines:Mean",
     "linear": "dsebench.estimators.baselines:Linear",
     "tuned": "dsebench.estimators.tuned:Tuned",
+    "residual": "dsebench.estimators.residual:Residual",
 }
 
 

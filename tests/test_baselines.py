@@ -13,6 +13,8 @@ from dsebench.estimators.lagwindow import mean_l2rel
 from dsebench.estimators.shred import SDN, SHRED
 from dsebench.estimators.svd import fit_basis
 from dsebench.estimators.testing import check_data, parametrize_with_checks
+from dsebench.estimators.kalman import EKF
+from dsebench.estimators.residual import Residual
 from dsebench.estimators.tuned import Tuned
 from dsebench.grid_models.errors import DsebenchError
 
@@ -20,7 +22,8 @@ SMALL = dict(window_fraction=0.3, train_precision="fp32")  # (patience None: 10,
 
 
 @parametrize_with_checks([Mean(), Linear(), Linear(lags=8, stride=3, energy=[0.99, 1.0], alpha=[0.0, 1e-3]),
-                          Tuned(SDN(**SMALL), grid={"energy": [0.99, 1.0]}, budget={"epochs": [1, 2]})])
+                          Tuned(SDN(**SMALL), grid={"energy": [0.99, 1.0]}, budget={"epochs": [1, 2]}),
+                          Residual(Linear(lags=8), SDN(epochs=1, **SMALL), folds=2)])
 def test_contract(estimator, check):
     check(estimator)
 
@@ -267,3 +270,23 @@ def test_a_rebuilt_board_lists_estimators_in_the_suites_order():
     assert _in_suite_order(df, "smoke")["estimator"].tolist() == ["SHRED", "EKF", "Linear", "Mean",
                                                                   "SVD floor (η = 1)"]
     assert _in_suite_order(df, "not-a-suite")["estimator"].tolist() == df["estimator"].tolist()
+
+
+def test_residual_adds_a_correction_trained_on_the_out_of_fold_residual_of_its_base():
+    d = check_data()
+    correction = SDN(epochs=1, **SMALL)
+    r = Residual(Linear(lags=8), correction, folds=2).fit(d.problem, d.train, d.val, seed=1)
+    np.testing.assert_array_equal(r.estimate_many(d.test.Z),
+                                  r.base_.estimate_many(d.test.Z) + r.correction_.estimate_many(d.test.Z))
+    alone = Linear(lags=8).fit(d.problem, d.train, d.val, seed=1)
+    np.testing.assert_array_equal(r.base_.coef_, alone.coef_)  # the base as it is fitted on its own
+    in_sample = Residual(Linear(lags=8), correction, folds=1).fit(d.problem, d.train, d.val, seed=1)
+    # out of fold, the base leaves the larger residual that it leaves on unseen scenarios
+    assert r.residual_scale_.mean() > in_sample.residual_scale_.mean()
+    info = r.fit_info()
+    assert info["epochs_run"] == 1 and info["fit_cpu_s"] > info["base_cpu_s"] > 0 and "base_svd_rank" in info
+    for bad, param in ((dict(folds=0), "folds"), (dict(base=EKF()), "base"),
+                       (dict(correction=SDN(epochs=2, patience=5)), "correction.params.patience")):
+        with pytest.raises(InvalidParameter) as exc:
+            Residual(**bad).check_params()
+        assert exc.value.param == param

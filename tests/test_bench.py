@@ -90,6 +90,11 @@ def test_shipped_suites_load():
      "key 'estimators[0].params.epochs': SHRED: epochs must be an integer >= 1, not 4.5"),
     ("[dataset]\n[[estimators]]\nname='sdn'\nparams={epochs=5, patience=8}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.patience': SDN: patience = 8 is above the cap epochs = 5"),
+    ("[dataset]\n[[estimators]]\nname='residual'\nparams={correction={name='sdn', params={epochs=2, patience=5}}}\n"
+     "[sweep]\nlayout=['A8']\n", "key 'estimators[0].params.correction.params.patience': Residual: correction: SDN: "
+     "patience = 5 is above"),
+    ("[dataset]\n[[estimators]]\nname='residual'\nparams={base={name='nope'}}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].params.base.name': unknown estimator 'nope'"),
     ("[dataset]\n[[estimators]]\nname='ukf'\nparams={alpha=0}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.alpha': UKF: alpha must be a number in (0, 1]"),
     ("[dataset]\n[[estimators]]\nname='ensemble'\nlayouts=['B1','B2']\nparams={members=[{name='sdn', "

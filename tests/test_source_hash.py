@@ -87,5 +87,8 @@ def test_a_fit_hashes_the_code_it_imports_and_no_other():
     assert "estimators/kalman.py" not in learned and not any(p.startswith("bench/") for p in learned)
     assert {"estimators/kalman.py", "estimators/kalman_core.py"} <= filters and "estimators/shred.py" not in filters
     assert "grid_models/simulate.py" in closure(testing)  # imported inside a function: it counts
+    # the package __init__ an import runs is hashed, but what it imports (every estimator, through
+    # the registry) is not followed
+    assert "estimators/__init__.py" in learned and "estimators/registry.py" not in learned
     a = env.files_hash(env.import_closure([shred.__file__]))
     assert a == env.files_hash(sorted(env.import_closure([shred.__file__]), reverse=True))
