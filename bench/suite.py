@@ -18,6 +18,7 @@ A suite::
     train_mismatch = 0.05                # optional: trained on randomised designs (the training and
                                          #   validation scenarios re-simulated on grids drawn at this
                                          #   mismatch, seeds apart from every test world's); default 0
+    layout_seeds = { A1 = [0, 1, 2] }    # optional: these seeds at these layouts, not sweep.seeds
     [[estimators]]
     name = "ensemble"
     label = "SHRED mean B1-B3"
@@ -59,7 +60,7 @@ SUITES_DIR = Path(__file__).resolve().parent / "suites"
 TOP_KEYS = {"name", "description", "dataset", "evaluation", "estimators", "sweep"}
 DATASET_KEYS = {"preset", "scenarios", "seed"}
 EVAL_KEYS = {"test_scenarios", "latency_steps", "breaker_delay"}
-ESTIMATOR_KEYS = {"name", "label", "params", "layouts", "train_mismatch"}
+ESTIMATOR_KEYS = {"name", "label", "params", "layouts", "train_mismatch", "layout_seeds"}
 SWEEP_KEYS = {"layout", "noise", "dropout", "mismatch", "events", "simulator", "seeds"}
 SWEEP_DEFAULTS = {"noise": [0.0], "dropout": [0.0], "mismatch": [0.0], "events": ["oracle"],
                   "simulator": ["dsebench"], "seeds": [0]}
@@ -88,6 +89,9 @@ class EstimatorSpec:
     #: randomised designs: the training and validation scenarios re-simulated on grids drawn at this
     #: mismatch (the worlds' law, their own seeds); 0: the design model's own trajectories
     train_mismatch: float = 0.0
+    #: ((layout, (seed, ...)), ...): the seeds this estimator runs at those layouts, in place of the
+    #: sweep's (more seeds where the evidence needs them); not in the key: a cell's seed is its own
+    layout_seeds: tuple = ()
 
     def key(self) -> str:
         return json.dumps({"name": self.name, "params": self.params, "layouts": self.layouts,
@@ -149,9 +153,12 @@ class Suite:
         out = []
         for est in self.estimators:
             layouts = ["+".join(est.layouts)] if est.layouts else self.sweep["layout"]
-            for layout, noise, dropout, seed, simulator, mismatch, events in itertools.product(
-                    layouts, self.sweep["noise"], self.sweep["dropout"], self.sweep["seeds"],
-                    self.sweep.get("simulator", ["dsebench"]), self.sweep["mismatch"], self.sweep["events"]):
+            seeds_at = dict(est.layout_seeds)
+            points = ((lay, noise, dropout, seed, *world) for lay in layouts
+                      for noise, dropout, seed, *world in itertools.product(
+                          self.sweep["noise"], self.sweep["dropout"], seeds_at.get(lay, self.sweep["seeds"]),
+                          self.sweep.get("simulator", ["dsebench"]), self.sweep["mismatch"], self.sweep["events"]))
+            for layout, noise, dropout, seed, simulator, mismatch, events in points:
                 if simulator != "dsebench" and mismatch:
                     continue  # another simulator re-simulates the design case itself (docs/protocol.md)
                 alpha, model = parse_noise(noise)
@@ -253,11 +260,19 @@ def load_suite(spec: str) -> Suite:
         if not isinstance(tm, (int, float)) or isinstance(tm, bool) or not 0 <= tm < 1:
             _fail(path, f"{where}.train_mismatch", f"train_mismatch {tm!r} must be a fraction in [0, 1) (the "
                   "mismatch of the randomised designs the estimator is trained on; 0: the design model)")
+        seeds_at = e.get("layout_seeds", {})
+        if not isinstance(seeds_at, dict):
+            _fail(path, f"{where}.layout_seeds", "must be a table of layout = [seeds], e.g. { A1 = [0, 1, 2] }")
+        layout_seeds = tuple((str(lay), tuple(_list_of(path, f"{where}.layout_seeds.{lay}", v, int)))
+                             for lay, v in seeds_at.items())
+        for lay, seeds in layout_seeds:
+            if len(set(seeds)) != len(seeds) or min(seeds) < 0:
+                _fail(path, f"{where}.layout_seeds.{lay}", f"seeds {list(seeds)} must be distinct integers >= 0")
         if label in labels:
             _fail(path, f"{where}.label", f"label {label!r} is used twice")
         labels.add(label)
         specs.append(EstimatorSpec(e["name"], label, params, layouts, target if target != e["name"] else "",
-                                   tuple(sources), float(tm)))
+                                   tuple(sources), float(tm), layout_seeds))
 
     sw = data["sweep"]
     for k, why in RETIRED_KEYS.items():
@@ -296,6 +311,12 @@ def load_suite(spec: str) -> Suite:
     for k, values in sweep.items():
         if len(set(map(repr, values))) != len(values):
             _fail(path, f"sweep.{k}", "lists a value twice")
+    for i, spec in enumerate(specs):  # more seeds at a layout the entry runs
+        runs = ["+".join(spec.layouts)] if spec.layouts else sweep["layout"]
+        for lay, _ in spec.layout_seeds:
+            if lay not in runs:
+                _fail(path, f"estimators[{i}].layout_seeds.{lay}", f"layout {lay!r} is not one this estimator runs "
+                      f"(sweep.layout: {', '.join(runs)})")
     delay = ev.get("breaker_delay", 0)
     if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0:
         _fail(path, "evaluation.breaker_delay", f"breaker delay {delay!r} must be a whole number of frames >= 0")

@@ -95,6 +95,12 @@ def test_shipped_suites_load():
      "patience = 5 is above"),
     ("[dataset]\n[[estimators]]\nname='residual'\nparams={base={name='nope'}}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.base.name': unknown estimator 'nope'"),
+    ("[dataset]\n[[estimators]]\nname='linear'\nlayout_seeds={A5=[0, 1]}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].layout_seeds.A5': layout 'A5' is not one this estimator runs"),
+    ("[dataset]\n[[estimators]]\nname='linear'\nlayout_seeds={A8=[1, 1]}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].layout_seeds.A8': seeds [1, 1] must be distinct integers >= 0"),
+    ("[dataset]\n[[estimators]]\nname='linear'\nlayout_seeds={A8=['x']}\n[sweep]\nlayout=['A8']\n",
+     "key 'estimators[0].layout_seeds.A8': entry 'x' is not a int"),
     ("[dataset]\n[[estimators]]\nname='ukf'\nparams={alpha=0}\n[sweep]\nlayout=['A8']\n",
      "key 'estimators[0].params.alpha': UKF: alpha must be a number in (0, 1]"),
     ("[dataset]\n[[estimators]]\nname='ensemble'\nlayouts=['B1','B2']\nparams={members=[{name='sdn', "
@@ -402,3 +408,15 @@ def test_every_row_records_the_environment_the_run_started_with(tmp_path, monkey
     monkeypatch.setattr(runner, "environment", env)
     df = runner.run_suite(load_suite(str(_suite(tmp_path))), tmp_path / "out", progress=False)
     assert set(df["env_commit"]) == {"commit1"} and len(df) > 2
+
+
+def test_the_realistic_suite_runs_three_seeds_of_the_learned_rows_at_a1_a5_a8_on_every_test_scenario():
+    suite = load_suite("realistic")
+    assert suite.evaluation["test_scenarios"] == 0  # all 68
+    seeds = {}
+    for c in suite.cells():
+        seeds.setdefault((c.estimator.label, c.layout), set()).add(c.seed)
+    for label in ("SHRED", "SDN", "Linear", "Mean"):
+        assert all(seeds[(label, lay)] == ({0, 1, 2} if lay in ("A1", "A5", "A8") else {0})
+                   for lay in suite.sweep["layout"])
+    assert all(seeds[("EKF", lay)] == {0} for lay in suite.sweep["layout"])
