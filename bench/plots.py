@@ -207,10 +207,16 @@ def learning_curves(curves: pd.DataFrame | None, path: Path) -> Path | None:
         part = curves[curves["estimator"] == est]
         layout_of = part.groupby("fit_key", sort=False)["layout"].first()
         order = _layout_order(layout_of)
+        lines = []  # (fit key, member): an ensemble's members each have a line
         for key in sorted(layout_of.index, key=lambda k: order.index(layout_of[k])):
-            c = part[part["fit_key"] == key]
+            fit = part[part["fit_key"] == key]
+            members = fit["member"] if "member" in fit.columns else pd.Series(np.nan, index=fit.index)
+            for m in dict.fromkeys(members.dropna().astype(int)) or [None]:
+                lines.append((key, m, fit if m is None else fit[members == m]))
+        for key, member, c in lines:
             r = c.iloc[0]
             label = str(r["layout"]) + (f", {r['noise_model'] or f'α={r.noise:g}'}" if several_noises else "")
+            label += f", member {member}" if member is not None else ""
             bound = bool(c["budget_bound"].iloc[0])
             style = dict(ls="--" if bound else "-", lw=1.2)
             line, = ax_e.plot(c["epoch"] + 1, c["val_error"], label=label + (" (budget-bound)" if bound else ""),

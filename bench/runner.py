@@ -381,11 +381,13 @@ def write_curve(out_dir: Path, fit_key: str, est) -> None:
     path = Path(out_dir) / CURVES / f"{fit_key}.csv"
     if path.exists():
         return
-    curve = est.learning_curve()
-    if curve is None:
+    # an ensemble keeps one curve per member (column "member"); any other fit has one, or none
+    curves = est.member_curves() if hasattr(est, "member_curves") else [(None, est.learning_curve())]
+    frames = [c.to_frame().assign(member=i if i is not None else pd.NA) for i, c in curves if c is not None]
+    if not frames:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda p: curve.to_frame().to_csv(p, index=False))
+    atomic_write(path, lambda p: pd.concat(frames, ignore_index=True).to_csv(p, index=False))
 
 
 def read_curves(results_dir, df: pd.DataFrame) -> pd.DataFrame | None:

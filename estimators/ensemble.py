@@ -106,9 +106,28 @@ class Ensemble(Estimator):
                                [[f for r in runs for f in r.failures[i]] for i in range(len(Z))])
 
     def fit_info(self):
-        """The members' training precisions ("fp32", "bf16"; "+"-joined where they differ)."""
+        """The members' training precisions ("fp32", "bf16"; "+"-joined where they differ) and, where
+        members train in epochs, their fits summed up: the most epochs any ran (``epochs_run``)
+        against the largest cap, ``stopped_early`` if early stopping ended every one,
+        ``budget_bound`` if any was cut short (how many: ``members_budget_bound``), and
+        ``fit_cpu_s``, their CPU seconds together."""
         used = sorted({m.fit_info().get("train_precision", DEFAULT_PRECISION) for m in self.fitted_members_})
-        return {"train_precision": "+".join(used)}
+        info = {"train_precision": "+".join(used)}
+        curves = [c for _, c in self.member_curves() if c is not None]
+        if curves:
+            bound = sum(bool(c.budget_bound) for c in curves)
+            info.update(epochs_run=max(len(c.epoch) for c in curves), epochs_cap=max(int(c.cap) for c in curves),
+                        stopped_early=all(bool(c.stopped_early) for c in curves), budget_bound=bound > 0,
+                        members_budget_bound=bound,
+                        fit_cpu_s=float(sum(c.cpu_s[-1] if len(c.cpu_s) else 0.0 for c in curves)))
+        return info
+
+    def member_curves(self):
+        """(member index, its :class:`~dsebench.estimators.learning.LearningCurve` or None) per
+        member: an ensemble has one curve per member, not one of its own (``learning_curve`` is
+        None), and the runner keeps them all."""
+        self.check_fitted()
+        return [(i, m.learning_curve()) for i, m in enumerate(self.fitted_members_)]
 
     def _save_extra(self, directory):
         for i, m in enumerate(self.fitted_members_):

@@ -4,8 +4,10 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
+from dsebench.bench.runner import write_curve
 from dsebench.estimators import registry, window_kernel
 from dsebench.estimators.base import Estimator, InvalidParameter, NotFittedError, in_range
 from dsebench.estimators.ensemble import Ensemble
@@ -186,7 +188,7 @@ def test_auto_precision_trains_in_float32_without_native_bf16(no_native_bf16):
     np.testing.assert_array_equal(auto.estimate(z), fp32.estimate(z))
     assert auto.fit_info()["train_precision"] == "fp32"
     ens = Ensemble(members=[SDN(**FAST), SHRED(lags=4, **FAST)]).fit(d.problem, d.train, d.val)
-    assert ens.fit_info() == {"train_precision": "fp32"}
+    assert ens.fit_info()["train_precision"] == "fp32"
 
 
 @pytest.mark.parametrize("cls", [SHRED, SDN])
@@ -333,6 +335,14 @@ def test_budget_bound_flags_a_fit_cut_short_and_not_one_stopped_early(tmp_path):
     assert again.fit_info() == early.fit_info()
     np.testing.assert_array_equal(again.learning_curve().cpu_s, early.learning_curve().cpu_s)
     assert Mean().fit(d.problem, d.train).learning_curve() is None  # nothing trains in epochs
+    # an ensemble: one curve per member, kept by the runner in one file, its fits summed up
+    ens = Ensemble(members=[short, early]).fit(d.problem, d.train, d.val, seed=0)
+    info = ens.fit_info()
+    assert info["budget_bound"] and info["members_budget_bound"] == 1 and not info["stopped_early"]
+    assert info["epochs_cap"] == 60 and info["fit_cpu_s"] > 0
+    write_curve(tmp_path, "ens", ens)
+    kept = pd.read_csv(tmp_path / "curves" / "ens.csv")
+    assert sorted(kept["member"].unique()) == [0, 1] and (kept[kept["member"] == 0]["budget_bound"]).all()
 
 
 def test_window_kernel_tanh_is_within_a_few_float32_ulp():
