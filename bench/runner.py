@@ -235,7 +235,12 @@ def fit_store_key(cell: Cell, est, problem, train, val) -> str:
 
     from .environment import CASE_DATA, ROOT, _model_kernel, files_hash, import_closure
 
-    files = import_closure(inspect.getsourcefile(c) for c in _estimator_classes(est))
+    sources = [_source_file(c) for c in _estimator_classes(est)]
+    if None in sources:  # a class with no file to read (defined interactively): the whole source tree
+        h = hashlib.sha256(json.dumps([cell.fit_key("", code_version()), repr(sources)]).encode())
+        _hash_data(h, train, val)
+        return h.hexdigest()[:20]
+    files = import_closure(sources)
     given_grid = GRID_MODEL in est.needs
     if given_grid:
         files += [f for f in (ROOT / CASE_DATA).rglob("*") if f.is_file() and "__pycache__" not in f.parts]
@@ -248,12 +253,24 @@ def fit_store_key(cell: Cell, est, problem, train, val) -> str:
                                      problem.dt, problem.noise_alpha, problem.dropout, problem.noise_model],
                          "code": files_hash(files), "kernel": _model_kernel() if given_grid else ""},
                         sort_keys=True, default=str).encode())
+    _hash_data(h, train, val)
+    return h.hexdigest()[:20]
+
+
+def _hash_data(h, train, val) -> None:
+    """Feed ``h`` the dtype, shape and bytes of the training and validation arrays (Z, X)."""
     for part in (train, val):
         for a in (part.Z, part.X):
             a = np.ascontiguousarray(a)
             h.update(repr((a.dtype.str, a.shape)).encode())
             h.update(memoryview(a).cast("B"))
-    return h.hexdigest()[:20]
+
+
+def _source_file(cls) -> str | None:
+    try:
+        return inspect.getsourcefile(cls)
+    except (TypeError, OSError):
+        return None
 
 
 def _estimator_classes(est):
