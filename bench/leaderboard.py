@@ -537,6 +537,30 @@ def latency_table(df: pd.DataFrame) -> str:
                                    "fit median [s]", "fit max [s]"], tablefmt="github")
 
 
+def cost_table(df: pd.DataFrame) -> str | None:
+    """Where the run's time went, per estimator: its cells and fits, the fits' time (each fit once,
+    as long as it took when it was made), the time to estimate the test streams, and every cell's
+    wall time in the run that scored it (its fit where that run made it, the latency timing and
+    the rest); the total in CPU hours, each worker one core."""
+    ok = _no_floors(df[df["status"] == "ok"])
+    if ok.empty or "cell_seconds" not in ok.columns:
+        return None
+    rows, total = [], float(ok["cell_seconds"].sum())
+    for est in _est_order(ok):
+        sub = ok[ok["estimator"] == est]
+        fits = sub.drop_duplicates("fit_key") if "fit_key" in sub.columns else sub
+        cpu = fits["fit_cpu_s"].sum() if "fit_cpu_s" in fits.columns and fits["fit_cpu_s"].notna().any() else np.nan
+        cells = float(sub["cell_seconds"].sum())
+        rows.append([est, len(sub), len(fits), f"{fits['fit_s'].sum() / 60:.1f}",
+                     "–" if _missing(cpu) else f"{cpu / 60:.1f}", f"{sub['estimate_s'].sum() / 60:.1f}",
+                     f"{cells / 60:.1f}", f"{100 * cells / total:.0f} %" if total > 0 else "–"])
+    table = tabulate(rows, headers=["estimator", "cells", "fits", "fits [min]", "fits [CPU min]",
+                                    "estimating the test streams [min]", "cells, this run [min]", "share"],
+                     tablefmt="github", disable_numparse=True)
+    return table + f"\n\nAll cells: {total / 3600:.2f} CPU hours (one core per worker; a cell whose saved fit was " \
+                   "loaded counts the fit under *fits* only)."
+
+
 def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),
            rebuilt_by: str | None = None, evidence=None, detail: str | None = None) -> str:
     """The leaderboard markdown; ``command`` reproduces the results, ``rebuilt_by`` (if any) rebuilt this file.
@@ -599,6 +623,9 @@ def render_detail(df: pd.DataFrame, suite_name: str, command: str, plots: list[s
     parts += ["## Failures: divergences, lost tracks, time to recover after clearing", "", failure_table(df), ""]
     parts += ["## Per-step latency (one streaming step, against the 20 ms PMU frame) and fit time", "",
               latency_table(df), ""]
+    cost = cost_table(df)
+    if cost:
+        parts += ["## Where the run's time went", "", cost, ""]
     for p in plots:
         if not p.endswith(("error-vs-pmus.png", "distribution.png")):
             parts += [f"![{p}]({p})", ""]

@@ -209,8 +209,12 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
                     "Not tested (fewer than 5 paired scenarios)", "[tiny-detail.md](tiny-detail.md)"):
         assert heading in md, heading
     for heading in ("## Mean ℓ2,rel of Δx [%]", "per variable class", "Failures: divergences, lost tracks",
-                    "Observability of each layout", "Per-step latency", "Reproduce: `dsebench run", "[tiny.md](tiny.md)"):
+                    "Observability of each layout", "Per-step latency", "Reproduce: `dsebench run", "[tiny.md](tiny.md)",
+                    "## Where the run's time went", "CPU hours (one core per worker"):
         assert heading in detail, heading
+    cost = detail.split("## Where the run's time went")[1]
+    sdn_row = next(line for line in cost.splitlines() if line.startswith("| SDN"))
+    assert [c.strip() for c in sdn_row.split("|")[2:4]] == [str(len(sdn)), "2"]  # its cells; one fit per layout
     assert len(md.split("## Verdict")[1].split("\n## ")[0].splitlines()) <= 40  # the verdict on one screen
     scores = pd.read_parquet(out / "scores.parquet")
     assert set(scores["phase"]) == {"all", "pre_fault", "fault_on", "first_second", "settled"}
