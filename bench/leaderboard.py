@@ -320,6 +320,36 @@ def phase_table(df: pd.DataFrame) -> str | None:
                                    "all"], tablefmt="github", disable_numparse=True)
 
 
+def measured_table(df: pd.DataFrame) -> str | None:
+    """Mean ℓ2,rel [%] over the variables the PMUs measure (V, θ, f at the PMU buses) and over the
+    rest, in the real grid's world(s): whether an estimator's error is in what it is shown or in
+    what it must infer (a decoder through an SVD basis can miss even the measured channels, which
+    a map from them keeps). Rows estimator, columns layouts, each cell "measured / rest"; None
+    without these scores."""
+    cols = ("l2rel_measured", "l2rel_unmeasured")
+    df = normalise(df)
+    ok = df[df["status"] == "ok"]
+    if not set(cols) <= set(ok.columns) or ok["l2rel_measured"].isna().all():
+        return None
+    real = ok[[_is_real(r) for _, r in ok.iterrows()]]
+    if real.empty:
+        return None
+    layouts = _layout_order(real["layout"])
+    rows = []
+    for point, part in _points(real):
+        for est, kind in _ordered(part):
+            if kind == "floor":
+                continue
+            at = part[part["estimator"] == est]
+            cells = []
+            for lay in layouts:
+                here = at[at["layout"] == lay]
+                m, u = here["l2rel_measured"].mean(), here["l2rel_unmeasured"].mean()
+                cells.append("–" if here.empty or _missing(m) else f"{m:.3g} / {u:.3g}")
+            rows.append([_row_label(est, kind), _short_point(at.iloc[0])] + cells)
+    return tabulate(rows, headers=["estimator", "world; noise", *layouts], tablefmt="github", disable_numparse=True)
+
+
 def best_table(df: pd.DataFrame, metric: str = "l2rel") -> list[tuple[str, str]]:
     """Per world and sweep point, one line per layout: the best deployable estimator (not a floor,
     not a filter told the exact model and the events), its score, and its margin over the linear
@@ -591,6 +621,13 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
                   "Phases from each scenario's own fault and clearing times (`docs/metrics.md`): pre-fault, "
                   "fault-on (fault to clearing), the first second after clearing, settled (the rest).", "",
                   phases, ""]
+    measured = measured_table(df)
+    if measured:
+        parts += ["## Mean ℓ2,rel [%] on the measured channels / on the rest, in the real grid's world", "",
+                  "Measured: V, θ and f at the PMU buses, which the estimator is shown (with the PMUs' errors); "
+                  "the rest: every other bus's and every machine's variables, which it must infer. An estimator "
+                  "that trails on the measured channels loses in its decoder (its SVD basis: see the floor rows "
+                  "above), not in what the PMUs leave unseen.", "", measured, ""]
     if detail:
         parts += [f"Detail: [{detail}]({detail}): ℓ2,rel of Δx, per variable class, the searches' choices, "
                   "observability, failures, latency and fit time, and the other figures.", ""]

@@ -54,12 +54,19 @@ def per_variable(X, X_hat, names, kinds) -> pd.DataFrame:
                          "rmse": e2 / np.sqrt(n_ok)})
 
 
-def summary(X, X_hat, names, kinds) -> dict:
-    """Means over all variables and per class, plus the share of usable samples."""
+def summary(X, X_hat, names, kinds, measured=None) -> dict:
+    """Means over all variables and per class, plus the share of usable samples. ``measured``: the
+    names of the variables the PMUs measure (a cell's channels, ``V_16``, ``theta_16``, ``f_16``):
+    then also the mean over those (``l2rel_measured``) and over the rest (``l2rel_unmeasured``),
+    which say whether an estimator's error is in what it is shown or in what it must infer."""
     pv = per_variable(X, X_hat, names, kinds)
     finite = np.isfinite(np.asarray(X_hat)).all(axis=2)
     out = {"l2rel": float(pv["l2rel"].mean()), "l2rel_dx": float(pv["l2rel_dx"].replace(np.inf, np.nan).mean()),
            "coverage": float(finite.mean())}
+    if measured is not None:
+        seen = pv["variable"].isin(set(measured))
+        out["l2rel_measured"] = float(pv.loc[seen, "l2rel"].mean()) if seen.any() else float("nan")
+        out["l2rel_unmeasured"] = float(pv.loc[~seen, "l2rel"].mean()) if (~seen).any() else float("nan")
     for k in CLASSES:
         sel = pv[pv["kind"] == k]
         if len(sel):

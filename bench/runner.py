@@ -355,7 +355,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     # variables the world's simulator has no counterpart for are scored as missing: left out, counted
     mapped = _mapped(world, problem.variables)
     metrics = summary(test.X[:, :, mapped], X_hat[:, :, mapped], [problem.variables[j] for j in mapped],
-                      [kinds[j] for j in mapped])
+                      [kinds[j] for j in mapped], measured=problem.channels)
     clear_frame = np.array([int(np.floor(scen[i].t_clear / problem.dt + 1e-9)) + 1 for i in test_idx])
     rec = recovery(test.X[:, :, mapped], X_hat[:, :, mapped], np.minimum(clear_frame, X_hat.shape[1] - 1),
                    problem.dt, floor=noise_floor([kinds[j] for j in mapped], cell.noise_model or None,

@@ -208,6 +208,15 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
                     "(lowest; n too small to test)", "No interval where a cell has fewer than 5 test scenarios",
                     "Not tested (fewer than 5 paired scenarios)", "[tiny-detail.md](tiny-detail.md)"):
         assert heading in md, heading
+    from dsebench.bench.leaderboard import measured_table
+
+    # the measured channels against the rest: in the real grid's world (here, the 5 % world as if told
+    # only the breakers), one "measured / rest" cell per estimator and layout
+    real = ok.assign(events=np.where(ok["mismatch"] > 0, "breakers", ok["events"]))
+    table = measured_table(real)
+    sdn_a8 = real[(real["estimator"] == "SDN") & (real["layout"] == "A8") & (real["mismatch"] > 0)].iloc[0]
+    assert f"{sdn_a8['l2rel_measured']:.3g} / {sdn_a8['l2rel_unmeasured']:.3g}" in table
+    assert measured_table(ok) is None  # no real grid's world in these results
     for heading in ("## Mean ℓ2,rel of Δx [%]", "per variable class", "Failures: divergences, lost tracks",
                     "Observability of each layout", "Per-step latency", "Reproduce: `dsebench run", "[tiny.md](tiny.md)",
                     "## Where the run's time went", "CPU hours (one core per worker"):

@@ -20,6 +20,10 @@ def test_l2rel_definitions():
     s = summary(X, X_hat, ["V_01", "omega_G01"], ["V", "omega"])
     assert s["l2rel"] == pytest.approx(pv["l2rel"].mean())
     assert s["l2rel_V"] == pytest.approx(pv.loc[0, "l2rel"]) and s["coverage"] == 1.0
+    assert "l2rel_measured" not in s
+    # split by what the PMUs measure: V_01 is a channel (of bus 1's PMU), the machine's speed is not
+    s = summary(X, X_hat, ["V_01", "omega_G01"], ["V", "omega"], measured=("V_01", "theta_01", "f_01"))
+    assert s["l2rel_measured"] == pv.loc[0, "l2rel"] and s["l2rel_unmeasured"] == 0.0
 
 
 def test_omega_flatters_plain_metric_not_dx():
