@@ -16,7 +16,13 @@ State of a frame, s = (y, u) with N = n + 2 n_bus entries:
 Each frame k:
 
 1. **predict** y as the EKF does (RK4 sub-steps of the model, the network solved inside, through
-   the topologies the estimator is told of; F its linearisation): y^-, P^- = F P F' + Q;
+   the topologies the estimator is told of; F its linearisation): y^-, P^- = F P F' + Q. While an
+   injection the model's network does not have is on (``hold_voltages``, the default: the
+   previous frame found one), the machines are predicted at the bus voltages last estimated, held
+   over the frame, instead of at the network's (``GridProcess.propagate_held``): a fault nobody
+   told it of then reaches the machines' prediction through the voltages the PMUs and the balance
+   found, as in the DAE itself, and not only their update. Not across a breaker operation told
+   inside the frame, which changes the voltages;
 2. **update** by Gauss-Newton on the stacked residuals (an iterated EKF, at most ``iterations``
    steps), started from the prior with the measured phasors put in at the PMU buses:
 
@@ -98,14 +104,15 @@ class DAE(_KalmanBase):
     Hyperparameters: those of :class:`dsebench.estimators.kalman.EKF` but ``disturbance_handling``
     (``model_error``, ``model_seed``, ``substeps``, ``q_scale``, ``pmu_tf``), plus ``q_g`` (the
     current balance's noise, a fraction of each bus's current scale), ``huber_c`` (the robust
-    constant, in standard deviations), ``iterations`` (Gauss-Newton steps per frame) and
-    ``v_prior`` (the spread of the bus voltages' prediction, p.u.).
+    constant, in standard deviations), ``iterations`` (Gauss-Newton steps per frame),
+    ``v_prior`` (the spread of the bus voltages' prediction, p.u.) and ``hold_voltages`` (predict the
+    machines at the voltages last estimated while an injection is on; False: at the network's).
     """
 
     name = "dae"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
-                 huber_c=1.345, iterations=4, v_prior=10.0):
+                 huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -117,6 +124,7 @@ class DAE(_KalmanBase):
         self.huber_c = huber_c
         self.iterations = iterations
         self.v_prior = v_prior
+        self.hold_voltages = hold_voltages
 
     def _rules(self):
         return self._model_rules() + [
@@ -124,6 +132,7 @@ class DAE(_KalmanBase):
             ("huber_c", in_range(self.huber_c, 0, low_open=True), "a number > 0 (standard deviations)"),
             ("iterations", in_range(self.iterations, 1, integer=True), "an integer >= 1"),
             ("v_prior", in_range(self.v_prior, 0, low_open=True), "a number > 0 [p.u.]"),
+            ("hold_voltages", isinstance(self.hold_voltages, (bool, np.bool_)), "True or False"),
         ]
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
@@ -172,7 +181,7 @@ class DAE(_KalmanBase):
 
     def fit_info(self):
         return {"q_g": float(self.q_g), "huber_c": float(self.huber_c), "iterations": int(self.iterations),
-                "v_prior": float(self.v_prior)}
+                "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
@@ -202,7 +211,15 @@ class DAE(_KalmanBase):
             if st["k"] == 0:
                 st["y"] = yield from self._align_angles(proc, st["y"], z)
             else:
-                y1, F = yield (proc, "propagate_linearized", st["y"], t - self.dt_, t)
+                t0 = t - self.dt_
+                if self.hold_voltages and st["injection"] and st["u"] is not None and proc.frame_plan(t0, t)[1]:
+                    # an injection the model's network does not have (a fault not told): the machines are
+                    # predicted at the voltages last estimated, not at the network's, until it is gone; not
+                    # across a breaker operation told inside the frame, which changes them
+                    nb = self.filter_model_.n_bus
+                    y1, F = yield (proc, "propagate_held", st["y"], t0, t, st["u"][:nb] + 1j * st["u"][nb:])
+                else:
+                    y1, F = yield (proc, "propagate_linearized", st["y"], t0, t)
                 FPF = F @ st["P"] @ F.T
                 st["y"], st["P"] = y1, FPF + (self._q_disturbance() if st["injection"] else np.diag(self.q_**2))
             v = (yield (proc, "network", st["y"][None, : proc.nx], t))[0]

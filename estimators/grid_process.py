@@ -141,21 +141,24 @@ class GridProcess:
         batch.m_pmu = {id(gctx): np.stack([p.m_pmu[id(c)] for p, c in zip(procs, ctxs)]).transpose(0, 2, 1)}
         return batch, gctx
 
-    def rhs(self, y, ctx):
+    def rhs(self, y, ctx, v_bus=None):
+        """dy/dt (B, n) of states y (B, n): the model's, and the PMU lags'. ``v_bus``: bus voltages
+        (n_bus,) complex held in place of the network's solution (:meth:`propagate_held`)."""
         x, z = y[:, : self.nx], y[:, self.nx:]
         out = np.empty_like(y)
-        _, (_, emf) = self.m.derivative(x, ctx, return_aux=True, out=out[:, : self.nx])
-        v = self._v_pmu(x, ctx, emf)
+        vt = None if v_bus is None else v_bus[self.m.gen_bus]
+        _, (_, emf) = self.m.derivative(x, ctx, return_aux=True, out=out[:, : self.nx], v_terminal=vt)
+        v = self._v_pmu(x, ctx, emf) if v_bus is None else np.broadcast_to(v_bus[self.cols], (len(y), len(self.cols)))
         # the lag: Tf dz/dt = theta - z, with theta the bus angle nearest z
         out[:, self.nx:] = self.m.lag_rate(v, z, self.tf)
         return out
 
-    def _rk4(self, y, ctx, h):
+    def _rk4(self, y, ctx, h, v_bus=None):
         c = self.m.clamp
-        k1 = self.rhs(y, ctx)
-        k2 = self.rhs(c(y + 0.5 * h * k1), ctx)
-        k3 = self.rhs(c(y + 0.5 * h * k2), ctx)
-        k4 = self.rhs(c(y + h * k3), ctx)
+        k1 = self.rhs(y, ctx, v_bus)
+        k2 = self.rhs(c(y + 0.5 * h * k1), ctx, v_bus)
+        k3 = self.rhs(c(y + 0.5 * h * k2), ctx, v_bus)
+        k4 = self.rhs(c(y + h * k3), ctx, v_bus)
         return c(y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
 
     def _substeps(self, t0, t1):
@@ -196,6 +199,21 @@ class GridProcess:
         for ctx, h in subs:
             F = self._phi(self.jacobian_rhs(y, ctx), h) @ F
             y = self._rk4(y[None], ctx, h)[0]
+        return y, F
+
+    def propagate_held(self, y, t0, t1, v_bus):
+        """(y(t1), F) as :meth:`propagate_linearized`, with the bus voltages held at ``v_bus`` (n_bus,)
+        complex p.u. over the frame instead of solved from the network: the machines see the
+        voltages a DAE estimator has found, a fault the network does not have included, and F is
+        the linearisation at those voltages (each machine then reaches only its own states). One
+        Jacobian per sub-step."""
+        y = np.array(y, dtype=float)
+        v_bus = np.asarray(v_bus, dtype=complex)
+        F = np.eye(len(y))
+        for ctx, h in self._substeps(t0, t1):
+            pert, eps = self.jacobian_rows(y)
+            F = self._phi(self.jacobian_from(y, self.rhs(pert, ctx, v_bus), eps, ctx, v_bus), h) @ F
+            y = self._rk4(y[None], ctx, h, v_bus)[0]
         return y, F
 
     @staticmethod
@@ -239,8 +257,9 @@ class GridProcess:
         eps = 1e-6 * (1.0 + np.abs(y)) if eps is None else eps
         return np.concatenate([y + self._jac[1] * eps, y[None]]), eps
 
-    def jacobian_from(self, y, f, eps, ctx):
-        """A from the rhs ``f`` of :meth:`jacobian_rows`'s states (and, at a limit, more calls in ``ctx``)."""
+    def jacobian_from(self, y, f, eps, ctx, v_bus=None):
+        """A from the rhs ``f`` of :meth:`jacobian_rows`'s states (and, at a limit, more calls in ``ctx``,
+        with the bus voltages ``v_bus`` held where ``f`` held them)."""
         n = len(y)
         singles, pattern, rows, cols, src = self._jac
         f0 = f[-1]
@@ -260,7 +279,7 @@ class GridProcess:
             for j in idx[inward]:
                 yj = y.copy()
                 yj[j] -= eps[j]
-                A[:, j] = self._wrap_lag_rates(f0 - self.rhs(yj[None], ctx)[0]) / eps[j]
+                A[:, j] = self._wrap_lag_rates(f0 - self.rhs(yj[None], ctx, v_bus)[0]) / eps[j]
             held_rows.append(idx[held])
         for rows in held_rows:  # after every inward column, so that no column refills a held row
             A[rows, :] = 0.0

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 #: the process functions a frame may request
-SERVED = ("propagate", "propagate_linearized", "measure", "jacobian_measure", "network")
+SERVED = ("propagate", "propagate_linearized", "propagate_held", "measure", "jacobian_measure", "network")
 #: the most batch rows of one model call: the gain is in gathering the streams' one-row calls (the
 #: EKF's mean, the outputs); calls of many rows already cost the same per row, and beyond a few
 #: hundred rows their temporaries fall out of cache (the UKF at 2048 rows was slower than alone)
@@ -131,6 +131,8 @@ class ProcessBatch:
             return (proc._jac[1].shape[0] + 1, tuple(h for _, h in subs)) if one_jacobian else None
         if name == "jacobian_measure":
             return len(proc.h_cols) + 1, times[0]
+        if name == "propagate_held":  # each stream's own voltages: served alone (a disturbed frame, rare)
+            return None
         return rows, times[0]
 
     def _group(self, procs, ctxs, rows):

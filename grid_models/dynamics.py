@@ -708,12 +708,15 @@ class GridModel:
                 break
         return v
 
-    def derivative(self, x, ctx: Context, return_aux: bool = False, out=None):
+    def derivative(self, x, ctx: Context, return_aux: bool = False, out=None, v_terminal=None):
         """State derivative dx/dt (B, n_states) at states x (B, n_states); time in seconds.
 
         With ``return_aux`` also returns (V_terminal (B, n_gen) complex, (E''_net, psi''d, psi''q, rot))
         for callers that need the algebraic solution consistent with this evaluation. ``out``: a
         (B, n_states) array (or view) to write dx/dt into, as the Kalman filters' augmented state does.
+        ``v_terminal``: the machines' terminal voltages (B, n_gen) or (n_gen,) complex p.u. to use
+        instead of the network's solution (a DAE estimator's voltages, which may carry a fault the
+        network does not have); the network is then not solved.
         """
         i = self.sl
         compiled = self.kernel == "numba"
@@ -721,7 +724,9 @@ class GridModel:
             x = np.ascontiguousarray(x)
         emf = self.emf(x, ctx)
         e, psi_dpp, psi_qpp, rot = emf
-        if ctx.z_bus is None:
+        if v_terminal is not None:
+            vt = np.ascontiguousarray(np.broadcast_to(np.asarray(v_terminal, dtype=complex), e.shape))
+        elif ctx.z_bus is None:
             vt = apply_map(ctx.m_gen, e)
         else:
             vt = self._zip_solve(e, ctx)[:, self.gen_bus]

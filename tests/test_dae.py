@@ -107,12 +107,39 @@ def test_its_jacobian_matches_finite_differences(ieee39):
     np.testing.assert_allclose(J, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
 
 
+def test_held_voltages_predict_the_machines_at_the_voltages_found():
+    """The machines' prediction at held bus voltages: at the network's own voltages the model's
+    derivative is the network's, bit for bit; through a fault the estimator is not told of, holding
+    the voltages it found (its default) tracks the machines better than predicting them on the
+    model's network, which has no fault."""
+    d = check_data()
+    m = d.problem.grid
+    op = m.operating_point()
+    x = op.x0 + 1e-2 * np.random.default_rng(2).standard_normal((2, m.n_states))
+    ctx = m.context([(op, Topology(fault=Fault(branch="16-17", location=0.4)))])
+    vt = m.network(x, ctx)[:, m.gen_bus]
+    np.testing.assert_array_equal(m.derivative(x, ctx, v_terminal=vt), m.derivative(x, ctx))
+    X, Z, problem = _stream(ALL, PMUModel(error_model="c37.118"), 1.2, "c37.118")
+    told = EventInfo.from_scenario(FAULT, "breakers")
+    kinds = [n.split("_")[0] for n in problem.variables]
+    machines = [j for j, k in enumerate(kinds) if k in ("omega", "delta", "psifd", "psi1d", "psi1q", "psi2q")]
+    fault_on = slice(21, 27)
+    err = {}
+    for hold in (True, False):
+        est = DAE(hold_voltages=hold).fit(problem)
+        X_hat = est.run_streams(Z, [told]).X
+        err[hold] = summary(X[:, fault_on][:, :, machines], X_hat[:, fault_on][:, :, machines],
+                            [problem.variables[j] for j in machines], [kinds[j] for j in machines])["l2rel"]
+    assert err[True] < err[False], err
+    assert DAE().fit(problem).fit_info()["hold_voltages"] is True
+
+
 def test_contract():
     check_estimator(DAE())
 
 
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
-                                          ("iterations", 1.5), ("v_prior", 0.0)])
+                                          ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes")])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)
