@@ -386,31 +386,28 @@ def _check_params_table(path, where, table, params, known, sources) -> str:
                 _fail(path, f"{member}.name", "missing")
             m["name"] = _check_params_table(path, member, m, m.get("params", {}), known, sources)
     if name == "tuned":
-        inner = params.get("estimator")
-        where_inner = f"{where}.params.estimator"
-        if not isinstance(inner, dict):
-            _fail(path, where_inner, "must be a table {name, params}: the estimator whose hyperparameters are searched")
-        _check_keys(path, where_inner, inner, {"name", "params"})
-        if "name" not in inner:
-            _fail(path, f"{where_inner}.name", "missing")
-        if inner["name"] in ("tuned", "ensemble"):
-            _fail(path, f"{where_inner}.name", f"a search over {inner['name']!r} is not supported")
-        inner["name"] = _check_params_table(path, where_inner, inner, inner.get("params", {}), known, sources)
+        _check_inner(path, f"{where}.params.estimator", params.get("estimator"), "a search", ("tuned", "ensemble"),
+                     known, sources, "must be a table {name, params}: the estimator whose hyperparameters are searched")
     if name == "residual":
         for part in ("base", "correction"):
-            inner = params.get(part)
-            if inner is None:
-                continue
-            where_inner = f"{where}.params.{part}"
-            if not isinstance(inner, dict):
-                _fail(path, where_inner, "must be a table {name, params}")
-            _check_keys(path, where_inner, inner, {"name", "params"})
-            if "name" not in inner:
-                _fail(path, f"{where_inner}.name", "missing")
-            if inner["name"] in ("tuned", "ensemble", "residual"):
-                _fail(path, f"{where_inner}.name", f"a residual over {inner['name']!r} is not supported")
-            inner["name"] = _check_params_table(path, where_inner, inner, inner.get("params", {}), known, sources)
+            if params.get(part) is not None:
+                _check_inner(path, f"{where}.params.{part}", params[part], "a residual",
+                             ("tuned", "ensemble", "residual"), known, sources, "must be a table {name, params}")
     return target
+
+
+def _check_inner(path, where, inner, what, refused, known, sources, not_a_table) -> None:
+    """An estimator table inside another's params (a search's estimator, a residual's parts):
+    {name, params}, a name that is not one of ``refused``, its params checked (the name resolved
+    in place)."""
+    if not isinstance(inner, dict):
+        _fail(path, where, not_a_table)
+    _check_keys(path, where, inner, {"name", "params"})
+    if "name" not in inner:
+        _fail(path, f"{where}.name", "missing")
+    if inner["name"] in refused:
+        _fail(path, f"{where}.name", f"{what} over {inner['name']!r} is not supported")
+    inner["name"] = _check_params_table(path, where, inner, inner.get("params", {}), known, sources)
 
 
 def _check_estimator_params(path, suite, case):
