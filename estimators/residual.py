@@ -92,8 +92,8 @@ class Residual(Estimator):
             raise InvalidParameter("folds", f"Residual: folds = {folds} is more than the {n} training scenarios")
         X = np.asarray(train.X, dtype=np.float64)
         cpu0 = time.process_time()
+        self.base_ = base.clone().fit(problem, train, val, seed=seed)  # the base the sum runs with
         if folds == 1:
-            self.base_ = base.clone().fit(problem, train, val, seed=seed)
             R = X - self.base_.estimate_many(train.Z)
         else:
             R = np.empty_like(X)
@@ -102,7 +102,6 @@ class Residual(Estimator):
                 held = group == g
                 part = Trajectories(train.Z[~held], train.X[~held], None)
                 R[held] = X[held] - base.clone().fit(problem, part, val, seed=seed).estimate_many(train.Z[held])
-            self.base_ = base.clone().fit(problem, train, val, seed=seed)
         R_val = np.asarray(val.X, dtype=np.float64) - self.base_.estimate_many(val.Z)
         self.base_cpu_s_ = time.process_time() - cpu0  # every base fit, the out-of-fold ones included
         self.residual_scale_ = np.sqrt(np.mean(R.reshape(-1, R.shape[-1]) ** 2, axis=0))
