@@ -1,8 +1,10 @@
 """Where a result came from: commit, dirty flag, package versions, CPU/GPU, threads.
 
-``code_version()`` is what keys cached cells: the package version and a hash of the source
-that cells run (``source_files()``), not the commit, so a commit that changes only docs,
-tests, suites or leaderboards keeps every finished cell.
+``code_version()`` is the package version and a hash of all the source that cells run
+(``source_files()``), not the commit: what a result records as the code that made it. A finished
+cell is keyed by less, the source it runs (``scoring_files()`` and its estimator's import closure:
+:func:`dsebench.bench.runner.cell_code_version`), so that a commit that changes only docs, tests,
+suites, leaderboards or another estimator's code keeps it.
 """
 
 from __future__ import annotations
@@ -106,6 +108,25 @@ def import_closure(files) -> list[Path]:
             if target is not None and target.resolve() not in seen:
                 todo.append(target.resolve())
     return sorted(seen | shallow)
+
+
+#: the module whose imports are the code every cell runs whatever its estimator: the suite and its
+#: cells, the metrics, the PMU model, the simulator and its worlds, the estimator base class
+SCORING_ROOT = "bench/runner.py"
+#: not part of it: the registry maps every estimator's name to its class, so it changes with every
+#: estimator added; a cell's own estimator is covered by its classes' import closure instead
+SCORING_EXCLUDE = ("estimators/registry.py",)
+
+
+@functools.lru_cache(maxsize=1)
+def scoring_files() -> tuple:
+    """The files of :data:`SCORING_ROOT`'s import closure (less :data:`SCORING_EXCLUDE`) and the case
+    data: what a finished cell depends on besides its estimator's own source
+    (:func:`dsebench.bench.runner.cell_code_version`)."""
+    skip = {(ROOT / e).resolve() for e in SCORING_EXCLUDE}
+    files = [f for f in import_closure([ROOT / SCORING_ROOT]) if f not in skip]
+    files += [f.resolve() for f in (ROOT / CASE_DATA).rglob("*") if f.is_file() and "__pycache__" not in f.parts]
+    return tuple(sorted(set(files)))
 
 
 def files_hash(files) -> str:
@@ -217,13 +238,18 @@ def source_hash(root: Path | str | None = None) -> str:
     return h.hexdigest()
 
 
+def package_version() -> str:
+    try:
+        return version("dsebench")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """What invalidates cached cells: the package version and a hash of the source cells run."""
-    try:
-        pkg = version("dsebench")
-    except PackageNotFoundError:
-        pkg = "unknown"
+    """The package version and a hash of all the source cells run (what a cell records as the code
+    that scored it; what keys a cell whose own source cannot be read)."""
+    pkg = package_version()
     # a run with the model's numpy form (DSEBENCH_KERNEL=numpy) differs from the compiled kernel's at the
     # rounding level: its cells are not the default run's, so neither reuses the other's
     kernel = _model_kernel()

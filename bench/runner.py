@@ -233,14 +233,13 @@ def fit_store_key(cell: Cell, est, problem, train, val) -> str:
     the data are simulated or measured gives a new key."""
     from dsebench.estimators.base import GRID_MODEL
 
-    from .environment import CASE_DATA, ROOT, _model_kernel, files_hash, import_closure
+    from .environment import CASE_DATA, ROOT, _model_kernel, files_hash
 
-    sources = [_source_file(c) for c in _estimator_classes(est)]
-    if None in sources:  # a class with no file to read (defined interactively): the whole source tree
-        h = hashlib.sha256(json.dumps([cell.fit_key("", code_version()), repr(sources)]).encode())
+    files = _estimator_files(est)
+    if files is None:  # a class with no file to read (defined interactively): the whole source tree
+        h = hashlib.sha256(json.dumps([cell.fit_key("", code_version()), "no source"]).encode())
         _hash_data(h, train, val)
         return h.hexdigest()[:20]
-    files = import_closure(sources)
     given_grid = GRID_MODEL in est.needs
     if given_grid:
         files += [f for f in (ROOT / CASE_DATA).rglob("*") if f.is_file() and "__pycache__" not in f.parts]
@@ -264,6 +263,45 @@ def _hash_data(h, train, val) -> None:
             a = np.ascontiguousarray(a)
             h.update(repr((a.dtype.str, a.shape)).encode())
             h.update(memoryview(a).cast("B"))
+
+
+def _estimator_files(est) -> list | None:
+    """The source files the classes of ``est`` import (:func:`import_closure` of each class's file and
+    of every estimator among its hyperparameters), or None where a class has no file to read."""
+    from .environment import import_closure
+
+    sources = [_source_file(c) for c in _estimator_classes(est)]
+    return None if None in sources else import_closure(sources)
+
+
+_CELL_CODE: dict = {}
+
+
+def cell_code_version(cell: Cell, case) -> str:
+    """What invalidates a finished cell (``OUT/cells/KEY.json``), and nothing else, so that it outlives
+    changes to code it does not run: another estimator's, the boards' rendering.
+
+    It is the package version and a hash of: the code every cell runs whatever its estimator
+    (:func:`~dsebench.bench.environment.scoring_files`: the runner's import closure, which holds the
+    suite, the metrics, the PMU model, the simulator and its worlds, the estimator base class, and the
+    case data); the source the estimator's classes import (:func:`_estimator_files`, grid_models/
+    included where they import it); and the model kernel. Where the estimator cannot be built or a
+    class has no file to read, the whole source tree (:func:`code_version`)."""
+    from .environment import _model_kernel, files_hash, package_version, scoring_files
+
+    spec = cell.estimator.key()
+    if spec not in _CELL_CODE:
+        try:
+            files = _estimator_files(build_estimator(cell, case))
+        except Exception:  # the cell will report why it cannot be built; key it by the whole tree
+            files = None
+        if files is None:
+            _CELL_CODE[spec] = code_version()
+        else:
+            kernel = _model_kernel()
+            _CELL_CODE[spec] = (f"{package_version()}+cell.{files_hash(set(files) | set(scoring_files()))[:16]}"
+                                + ("" if kernel == "numba" else f".{kernel}-model"))
+    return _CELL_CODE[spec]
 
 
 def _source_file(cls) -> str | None:
@@ -365,7 +403,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
     p50, p99 = step_latency(est, test, int(evaluation.get("latency_steps", 100)))
     samples = out_dir / "samples"
     samples.mkdir(parents=True, exist_ok=True)
-    key = cell.key(ds.manifest["content_hash"], code_version(), evaluation)
+    key = cell.key(ds.manifest["content_hash"], cell_code_version(cell, st["case"]), evaluation)
     table, sums, by_phase = scenario_scores(test.X[:, :, mapped], X_hat[:, :, mapped], [kinds[j] for j in mapped],
                                             [scen[i] for i in test_idx], test_idx, problem.dt)
     write_scenario_scores(out_dir, key, cell.identity(), table, sums, rec["per_scenario"], run.failures)
@@ -385,7 +423,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "train_precision": DEFAULT_PRECISION, **est.layout_diagnostics(), **est.fit_info(),
             "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
-            "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
+            "cell_code_version": cell_code_version(cell, st["case"]), "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
             "fit_store_key": st["store"], "fit_code_version": st["fit_code"],
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), **by_phase, "status_detail": ""}
 
@@ -548,10 +586,14 @@ def run_suite(suite: Suite, out_dir, *, only=None, jobs: int = 1, executor: str 
     cells_dir = out / "cells"
     cells = select(suite.cells(), only)
     ds = dataset_for(suite.dataset)
-    keys = {c: c.key(ds.manifest["content_hash"], code_version(), suite.evaluation) for c in cells}
-    # cells are keyed by their content (estimator, data, axes, world, seed, source code): a cell already
-    # in OUT is exactly this computation, so a second run (or one after an interruption, or after a
-    # commit that changed only docs or tests) only does what is missing
+    from dsebench.grid_models.io import load_case
+
+    case = load_case(ds.manifest["spec"]["case"])
+    keys = {c: c.key(ds.manifest["content_hash"], cell_code_version(c, case), suite.evaluation) for c in cells}
+    # cells are keyed by their content (estimator, data, axes, world, seed, and the source they run:
+    # cell_code_version): a cell already in OUT is exactly this computation, so a second run (or one
+    # after an interruption, or after a commit that changed only docs, tests or code the cell does
+    # not run) only does what is missing
     done = {p.stem for p in cells_dir.glob("*.json")} if cells_dir.exists() else set()
     cells_dir.mkdir(parents=True, exist_ok=True)
     todo = [c for c in cells if keys[c] not in done]

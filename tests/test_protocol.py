@@ -235,6 +235,7 @@ def test_a_code_change_a_fit_does_not_import_keeps_its_saved_fit(tmp_path, monke
 
     # another source tree (say, the scoring changed): every cell reruns, on the fits already saved
     monkeypatch.setattr(runner, "code_version", lambda: "0+src.elsewhere")
+    monkeypatch.setattr(runner, "cell_code_version", lambda cell, case: "0+cell.elsewhere")
     monkeypatch.setattr(runner, "build_estimator", unfittable)
     runner._CACHE.clear()
     again = runner.run_suite(suite, out, progress=False)
@@ -257,6 +258,35 @@ def test_a_code_change_a_fit_does_not_import_keeps_its_saved_fit(tmp_path, monke
     assert key != runner.fit_store_key(cell, st["est"], st["problem"], train, Trajectories(changed, val.X, None))
     monkeypatch.setattr(environment, "files_hash", lambda files: "edited")
     assert key != runner.fit_store_key(cell, st["est"], st["problem"], train, val)
+
+
+def test_a_finished_cell_outlives_changes_to_code_it_does_not_run(tmp_path, monkeypatch):
+    suite = load_suite(str(_suite(tmp_path, "w3", "[0.0]", '["oracle"]')))
+    out = tmp_path / "out"
+    first = runner.run_suite(suite, out, progress=False)
+    # the tree changed elsewhere (another estimator's file, a table's layout): no cell reruns
+    monkeypatch.setattr(runner, "code_version", lambda: "0+src.elsewhere")
+    monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("no cell may rerun"))
+    again = runner.run_suite(suite, out, progress=False)
+    assert (again["l2rel"].to_numpy() == first["l2rel"].to_numpy()).all()
+    # what each cell's key covers: the scoring code every cell runs, and its own estimator's closure
+    from dsebench.grid_models.io import load_case
+
+    case = load_case("ieee39")
+    sdn, ekf = (next(c for c in suite.cells() if c.estimator.label == lab) for lab in ("SDN", "EKF"))
+    files = {name: {f.relative_to(environment.ROOT).as_posix()
+                    for f in runner._estimator_files(runner.build_estimator(c, case))} for name, c in
+             (("SDN", sdn), ("EKF", ekf))}
+    scoring = {f.relative_to(environment.ROOT).as_posix() for f in environment.scoring_files()}
+    assert {"bench/metrics.py", "bench/runner.py", "grid_models/pmu.py", "grid_models/worlds.py",
+            "estimators/base.py"} <= scoring and "estimators/registry.py" not in scoring
+    assert "estimators/shred.py" in files["SDN"] and "estimators/kalman.py" not in files["SDN"] | scoring
+    assert "estimators/kalman.py" in files["EKF"] and "estimators/shred.py" not in files["EKF"] | scoring
+    before = runner.cell_code_version(sdn, case)
+    assert before != runner.cell_code_version(ekf, case)
+    monkeypatch.setattr(runner, "_CELL_CODE", {})  # (restored after the test, as the patch below is)
+    monkeypatch.setattr(environment, "files_hash", lambda files: "edited")  # a change to any file it runs
+    assert runner.cell_code_version(sdn, case) != before
 
 
 def test_a_commit_that_changes_no_code_keeps_every_finished_cell(tmp_path, monkeypatch):
