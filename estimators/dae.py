@@ -98,6 +98,57 @@ STEP_TOL = 1e-7
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 
 
+class _JacobianPattern:
+    """The fixed sparsity of J = [J_y, J_u] in one topology and one set of usable channels, built
+    once from the triplets' (row, col) and reused by every Gauss-Newton step and frame that has them:
+    J_y as a CSR matrix whose ``data`` each step overwrites, and the sparse product J_u J_u' as index
+    pairs. At these sizes (a few hundred rows) building, slicing and transposing scipy objects each
+    step cost more than the arithmetic.
+
+    ``rows``, ``cols``: the triplets' indices in the order :meth:`DAE._jacobian_triplets` gives them
+    (repeats add up); ``shape``: (m, N); ``n``: the number of y columns."""
+
+    def __init__(self, rows, cols, shape, n):
+        m, N = shape
+        self.m, self.n, self.nu = m, n, N - n
+        on_y = cols < n
+        self.y_sel, self.u_sel = np.flatnonzero(on_y), np.flatnonzero(~on_y)
+        y_lin, self.y_inv = np.unique(rows[on_y] * n + cols[on_y], return_inverse=True)
+        y_rows = y_lin // n
+        self.Jy = scipy.sparse.csr_matrix((np.zeros(y_lin.size), y_lin % n,
+                                           np.searchsorted(y_rows, np.arange(m + 1))), shape=(m, n))
+        u_lin, self.u_inv = np.unique(rows[~on_y] * self.nu + (cols[~on_y] - n), return_inverse=True)
+        self.u_rows, self.u_cols = u_lin // self.nu, u_lin % self.nu
+        self.n_u = u_lin.size
+        # (J_u J_u')_ij = sum over columns k of J_u[i, k] J_u[j, k]: every pair of entries in one column
+        order = np.argsort(self.u_cols, kind="stable")
+        starts = np.searchsorted(self.u_cols[order], np.arange(self.nu + 1))
+        a, b = [], []
+        for k in range(self.nu):
+            e = order[starts[k]:starts[k + 1]]
+            a.append(np.repeat(e, e.size))
+            b.append(np.tile(e, e.size))
+        a, b = np.concatenate(a), np.concatenate(b)
+        target, self.pair_inv = np.unique(self.u_rows[a] * m + self.u_rows[b], return_inverse=True)
+        self.pair_a, self.pair_b = a, b
+        self.pair_i, self.pair_j = target // m, target % m
+
+    def split(self, vals):
+        """(J_y with ``vals``'s y entries, J_u's entry values (summed repeats))."""
+        self.Jy.data[:] = np.bincount(self.y_inv, weights=vals[self.y_sel], minlength=self.Jy.data.size)
+        return self.Jy, np.bincount(self.u_inv, weights=vals[self.u_sel], minlength=self.n_u)
+
+    def add_ju_jut(self, S, u_vals, scale):
+        """S += scale J_u J_u' (S dense (m, m), in place)."""
+        prod = np.bincount(self.pair_inv, weights=u_vals[self.pair_a] * u_vals[self.pair_b],
+                           minlength=self.pair_i.size)
+        S[self.pair_i, self.pair_j] += scale * prod  # (each (i, j) once: no repeat is lost)
+
+    def ju_t(self, u_vals, a):
+        """J_u' a (nu,)."""
+        return np.bincount(self.u_cols, weights=u_vals * a[self.u_rows], minlength=self.nu)
+
+
 class DAE(_KalmanBase):
     """Robust iterated EKF on the DAE model, the bus voltages as states (see the module docstring).
 
@@ -195,7 +246,7 @@ class DAE(_KalmanBase):
         return {"proc": proc, "k": 0, "t": 0.0, "y": proc.y0(), "P": np.diag(self.p0_**2), "nis": [],
                 "failure": None, "theta_out": None, "zf": None, "Y": ys, "Yri": yri,
                 "w": np.ones(nb), "injection": False, "n_injection": 0, "iterations_used": 0,
-                "u": None, "disturbed": 0,
+                "u": None, "disturbed": 0, "patterns": {},
                 # the EKF's disturbance test runs when the fault is not told (events breakers or none)
                 "handling": not (events is not None and events.knows_fault)}
 
@@ -295,6 +346,12 @@ class DAE(_KalmanBase):
         """J = -d r / d s (the rows' derivative, m x N), sparse CSR, assembled from triplets in one
         call: the PMU rows and Y analytic, the EMF columns exact (linear in the fluxes; j E'' in
         delta), the ZIP loads by forward differences."""
+        rows, cols, vals, shape = self._jacobian_triplets(st, proc, s, keep, t)
+        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=shape)
+
+    def _jacobian_triplets(self, st, proc, s, keep, t):
+        """(rows, cols, vals, shape) of :meth:`jacobian`'s entries (a (row, col) may repeat: the
+        entries add up)."""
         m = self.filter_model_
         n, nb = proc.n, m.n_bus
         y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
@@ -310,7 +367,7 @@ class DAE(_KalmanBase):
         rows = np.concatenate([parts[0][0]] + [p[0] + mp for p in parts[1:]])
         cols = np.concatenate([p[1] for p in parts])
         vals = np.concatenate([p[2] for p in parts])
-        return scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(mp + 2 * nb, n + 2 * nb))
+        return rows, cols, vals, (mp + 2 * nb, n + 2 * nb)
 
     def _pmu_triplets(self, proc, v, keep):
         """The PMU rows' derivatives: V, theta (deg) and f of PMU j in its bus's Re V, Im V, and f in
@@ -397,19 +454,22 @@ class DAE(_KalmanBase):
         mp = keep.size
         for it in range(int(self.iterations)):
             r, g = self.residuals(st, proc, s, z, keep, t)
-            J = self.jacobian(st, proc, s, keep, t)
-            Jy, Ju = J[:, :n], J[:, n:]
-            JPy = (Jy @ P)  # (m, n) dense: sparse rows times the dense prior
-            # the balance rows' variance from the machine states' prior: a bus whose residual the
-            # machines' uncertainty explains is not an unknown injection
-            var_x = np.asarray(Jy[mp:].multiply(JPy[mp:]).sum(axis=1)).ravel()
+            rows, cols, vals, shape = self._jacobian_triplets(st, proc, s, keep, t)
+            pattern = self._pattern(st, proc, t, keep, rows, cols, shape)
+            Jy, u_vals = pattern.split(vals)
+            JPy = Jy @ P  # (m, n) dense: sparse rows times the dense prior
+            S = np.asarray(Jy @ JPy.T)
+            # the balance rows' variance from the machine states' prior (the diagonal of J_y P J_y'): a
+            # bus whose residual the machines' uncertainty explains is not an unknown injection
+            var_x = np.diag(S)[mp:].copy()
             w = self._weights(g, var_x)
-            S = np.asarray(Jy @ JPy.T) + self.v_prior**2 * (Ju @ Ju.T).toarray()
+            pattern.add_ju_jut(S, u_vals, self.v_prior**2)
             S[np.diag_indices_from(S)] += np.concatenate([r2, sg2 / w, sg2 / w])
             L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
-            nu = r + J @ (s - s_pr)
+            d = s - s_pr
+            nu = r + np.bincount(rows, weights=vals * d[cols], minlength=shape[0])  # r + J (s - s_pr)
             a = scipy.linalg.cho_solve((L, True), nu, check_finite=False)
-            step = np.concatenate([JPy.T @ a, self.v_prior**2 * (Ju.T @ a)])
+            step = np.concatenate([JPy.T @ a, self.v_prior**2 * pattern.ju_t(u_vals, a)])
             s_new = s_pr + step
             moved = float(np.max(np.abs(s_new - s)))
             s = s_new
@@ -426,6 +486,15 @@ class DAE(_KalmanBase):
         if freeze_machines:  # no cross-covariance was used, none is created: the x block is the prior's
             P_post[:nx, :nx] = P_prior[:nx, :nx]
         return s[:n], 0.5 * (P_post + P_post.T), s[n:], value, mp, bool(np.min(w) < INJECTION_W)
+
+    def _pattern(self, st, proc, t, keep, rows, cols, shape):
+        """J's sparsity in this frame's topology and channels (:class:`_JacobianPattern`), built on
+        first use and kept in the stream's state."""
+        key = (proc.segment_before(t), keep.tobytes())
+        cache = st.setdefault("patterns", {})
+        if key not in cache:
+            cache[key] = _JacobianPattern(rows, cols, shape, proc.n)
+        return cache[key]
 
     def _start(self, proc, s_pr, z, keep):
         """The Gauss-Newton's first point: the prior with the measured phasors put in at the PMU buses
