@@ -94,9 +94,17 @@ def test_results_name_the_kernel_and_keep_the_numpy_forms_cells_apart(monkeypatc
     try:
         kernel, version = fresh()
         assert kernel == "numba" and not version.endswith("-model")
+        from dsebench.bench import runner
+        from dsebench.bench.suite import load_suite
+
+        cell = next(c for c in load_suite("smoke").cells() if c.estimator.name == "ekf")
+        case = load_case("ieee39")
+        cell_version = runner.cell_code_version(cell, case)
         monkeypatch.setenv("DSEBENCH_KERNEL", "numpy")
         kernel, other = fresh()
         assert kernel == "numpy" and other == version + ".numpy-model"
+        # a finished cell's key names the kernel too, in the same process
+        assert runner.cell_code_version(cell, case) == cell_version + ".numpy-model"
     finally:
         monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
         fresh()
