@@ -289,8 +289,7 @@ def cell_code_version(cell: Cell, case) -> str:
     class has no file to read, the whole source tree (:func:`code_version`)."""
     from .environment import _model_kernel, files_hash, package_version, scoring_files
 
-    kernel = _model_kernel()
-    spec = (cell.estimator.key(), kernel)  # (DSEBENCH_KERNEL may change within a process)
+    spec = cell.estimator.key()
     if spec not in _CELL_CODE:
         try:
             files = _estimator_files(build_estimator(cell, case))
@@ -299,6 +298,7 @@ def cell_code_version(cell: Cell, case) -> str:
         if files is None:
             _CELL_CODE[spec] = code_version()
         else:
+            kernel = _model_kernel()
             _CELL_CODE[spec] = (f"{package_version()}+cell.{files_hash(set(files) | set(scoring_files()))[:16]}"
                                 + ("" if kernel == "numba" else f".{kernel}-model"))
     return _CELL_CODE[spec]
@@ -423,8 +423,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
             "train_precision": DEFAULT_PRECISION, **est.layout_diagnostics(), **est.fit_info(),
             "uses_grid_model": "grid_model" in est.needs,
             "n_pmus": len(st["buses"]), "dataset_hash": ds.manifest["content_hash"], "code_version": code_version(),
-            "cell_code_version": cell_code_version(cell, st["case"]),
-            "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
+            "cell_code_version": cell_code_version(cell, st["case"]), "fit_key": cell.fit_key(ds.manifest["content_hash"], code_version()), "key": key,
             "fit_store_key": st["store"], "fit_code_version": st["fit_code"],
             "test_scenario_ids": json.dumps([int(i) for i in test_idx]), **by_phase, "status_detail": ""}
 

@@ -85,16 +85,18 @@ def test_the_kernel_is_chosen_by_argument_or_environment(monkeypatch):
 def test_results_name_the_kernel_and_keep_the_numpy_forms_cells_apart(monkeypatch):
     from dsebench.bench import environment
 
-    def fresh():
+    from dsebench.bench import runner
+
+    def fresh():  # the kernel is fixed per process: its caches are cleared to play another process
         environment.code_version.cache_clear()
         environment.environment.cache_clear()
+        runner._CELL_CODE.clear()
         return environment.environment()["model_kernel"], environment.code_version()
 
     monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
     try:
         kernel, version = fresh()
         assert kernel == "numba" and not version.endswith("-model")
-        from dsebench.bench import runner
         from dsebench.bench.suite import load_suite
 
         cell = next(c for c in load_suite("smoke").cells() if c.estimator.name == "ekf")
@@ -103,7 +105,7 @@ def test_results_name_the_kernel_and_keep_the_numpy_forms_cells_apart(monkeypatc
         monkeypatch.setenv("DSEBENCH_KERNEL", "numpy")
         kernel, other = fresh()
         assert kernel == "numpy" and other == version + ".numpy-model"
-        # a finished cell's key names the kernel too, in the same process
+        # a finished cell's key names the kernel too
         assert runner.cell_code_version(cell, case) == cell_version + ".numpy-model"
     finally:
         monkeypatch.delenv("DSEBENCH_KERNEL", raising=False)
