@@ -23,6 +23,36 @@ LEADERBOARDS = Path("leaderboards")
 
 RUN_COMMAND = "run_command.txt"  # beside the results: the command that produced them
 
+#: options of ``dsebench run`` / ``report`` that name this machine's folders or how it printed, not
+#: what was computed: a board's Reproduce line leaves them out (with their values)
+_LOCAL_OPTIONS = {"--out": True, "--leaderboards": True, "--scheduler": True, "--resume": False, "--json": False}
+
+
+def portable_command(command: str) -> str:
+    """``command`` as a reader reruns it elsewhere: without the folders it wrote to (``--out``,
+    ``--leaderboards``), a Dask scheduler's address, ``--resume`` or ``--json``, which change
+    where results go and how progress prints, never the numbers. An absolute results folder given to
+    ``dsebench report`` becomes ``RESULTS``. Suite, ``-j``, ``--only`` and ``--executor`` stay."""
+    import shlex
+
+    try:
+        words = shlex.split(command)
+    except ValueError:  # an unbalanced quote: keep it as it was recorded
+        return command
+    kept, skip = [], False
+    for w in words:
+        if skip:
+            skip = False
+            continue
+        name = w.split("=", 1)[0]
+        if name in _LOCAL_OPTIONS:
+            skip = _LOCAL_OPTIONS[name] and "=" not in w
+            continue
+        kept.append(w)
+    if kept[:2] == ["dsebench", "report"]:
+        kept = [("RESULTS" if Path(w).is_absolute() else w) if not w.startswith("-") else w for w in kept]
+    return " ".join(shlex.quote(w) for w in kept)
+
 
 def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Path:
     """Leaderboard and plots of the results in ``results_dir``. ``command`` is the command line
@@ -65,6 +95,7 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
         if fn(path) is not None:
             made.append(path.name)
     md, detail = out / f"{suite_name}.md", out / f"{suite_name}-detail.md"
+    command, rebuilt_by = portable_command(command), rebuilt_by and portable_command(rebuilt_by)
     text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by, evidence=evidence, detail=detail.name)
     atomic_write(detail, lambda p: Path(p).write_text(render_detail(df, suite_name, command, made, rebuilt_by,
                                                                     board=md.name)))

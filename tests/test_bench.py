@@ -245,7 +245,21 @@ def test_run_report_resume_and_failures(tmp_path, monkeypatch, capsys):
     # and still names the run that reproduces the numbers, beside the report that rebuilt the file
     run_line = md.split("Reproduce: ")[1].splitlines()[0]
     assert again.split("Reproduce: ")[1].startswith(run_line + " (this file rebuilt")
-    assert f"`dsebench report {out}" in again
+    assert "`dsebench report RESULTS`" in again  # this machine's folders are not part of the recipe
+    assert str(out) not in again and str(lb) not in again
+
+
+def test_a_boards_reproduce_line_names_no_local_folder():
+    from dsebench.bench.report import portable_command
+
+    run = ("dsebench run realistic -j 2 --out /root/runs/realistic --resume --json --leaderboards=/tmp/lb "
+           "--only estimator=dae,layout=A5")
+    assert portable_command(run) == "dsebench run realistic -j 2 --only estimator=dae,layout=A5"
+    assert portable_command("dsebench run smoke -j 1 --executor dask --scheduler tcp://10.0.0.1:8786") == \
+        "dsebench run smoke -j 1 --executor dask"
+    assert portable_command("dsebench report /root/runs/x --leaderboards /tmp/lb") == "dsebench report RESULTS"
+    assert portable_command("dsebench report results/npcc-pmu-count") == "dsebench report results/npcc-pmu-count"
+    assert portable_command("dsebench run 'my suite.toml' -j 2") == "dsebench run 'my suite.toml' -j 2"
 
 
 RANDOMISED = """
