@@ -324,6 +324,8 @@ def cmd_run(args) -> int:
 
     suite = load_suite(args.suite)
     out = args.out or f"results/{suite.name}"
+    if args.plan:
+        return _plan(suite, out, args)
     df = run_suite(suite, out, only=args.only, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                    resume=args.resume, progress=not args.json)
     md = write_report(out, suite.name, args.command_line, out_dir=args.leaderboards)
@@ -337,6 +339,22 @@ def cmd_run(args) -> int:
         print(f"{n_cells} cells ({n_err} failed) and {floors} floor rows -> {out}/results.parquet; leaderboard {md}")
         for _, r in df[df["status"] == "error"].iterrows():
             print(f"  cell {r['estimator']} on {r['layout']} failed: {r['error']}", file=sys.stderr)
+    return 0
+
+
+def _plan(suite, out, args) -> int:
+    from dsebench.bench import plan
+
+    plan.check_out_dir(out)
+    cells = plan.plan(suite, out, only=args.only)
+    if args.json:
+        table = plan.summary(cells)
+        _print_json({"suite": suite.name, "results": str(out), "cells": len(cells),
+                     "done": int(cells["done"].sum()),
+                     "estimators": [{k: (None if isinstance(v, float) and v != v else v) for k, v in r.items()}
+                                    for r in table.to_dict("records")]})
+    else:
+        print(plan.render(cells, suite.name, out))
     return 0
 
 
@@ -528,6 +546,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results directory (default results/SUITE)")
     p.add_argument("--leaderboards", help="where the leaderboard and plots go (default leaderboards/)")
     p.add_argument("--json", action="store_true", help="print a JSON summary, no progress bars")
+    p.add_argument("--plan", action="store_true",
+                   help="run nothing: say which cells of the suite (or --only) are done in --out, and what the "
+                        "rest will cost in CPU hours, from the done cells' own times")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("report", help="rebuild leaderboard and plots from stored results",

@@ -381,6 +381,41 @@ def test_only_selects_cells(tmp_path):
         runner.select(cells, "colour=red")
 
 
+def test_plan_says_what_is_done_and_prices_the_rest_from_the_done_cells(tmp_path, monkeypatch, capsys):
+    from dsebench.bench import plan
+
+    suite_path, out = _suite(tmp_path), tmp_path / "res"
+    assert main(["run", str(suite_path), "--plan", "--out", str(out)]) != 0  # no such folder: says so
+    assert str(out) in capsys.readouterr().err
+    for only in ("estimator=EKF,layout=A8", "estimator=SDN,layout=A8,mismatch=0.05"):
+        assert main(["run", str(suite_path), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json",
+                     "--only", only]) == 0
+    capsys.readouterr()
+    monkeypatch.setattr(runner, "run_group", lambda *a: pytest.fail("--plan must not run cells"))
+    cells = plan.plan(load_suite(str(suite_path)), out)
+    assert len(cells) == 8 and cells["done"].sum() == 3
+    done = cells[cells["done"]]
+    ekf, sdn = cells[cells["estimator"] == "EKF"], cells[cells["estimator"] == "SDN"]
+    # EKF's cells left, on the other layout, are priced at its done cells' median scoring time
+    assert np.allclose(ekf.loc[~ekf["done"], "estimate_s_left"], ekf.loc[ekf["done"], "estimate_s"].median())
+    # SDN's other world at A8 reuses the fit; its other layout's fit is charged once, to one cell
+    sdn_fit = done.loc[done["estimator"] == "SDN", "fit_s"].iloc[0]
+    assert sdn.loc[(sdn["layout"] == "A8") & ~sdn["done"], "fit_s_left"].tolist() == [0.0]
+    assert sorted(sdn.loc[sdn["layout"] != "A8", "fit_s_left"]) == [0.0, sdn_fit]
+    table = plan.summary(cells).set_index("estimator")
+    assert table.loc["SDN", "cells done"] == "1 / 4" and table.loc["SDN", "fits done"] == "1 / 2"
+    assert np.isclose(table.loc["SDN", "CPU h spent"] * 3600, sdn_fit + done.loc[done["estimator"] == "SDN",
+                                                                                   "estimate_s"].sum())
+    left = cells.loc[cells["estimator"] == "SDN", ["estimate_s_left", "fit_s_left"]].to_numpy().sum() / 3600
+    assert np.isclose(table.loc["SDN", "CPU h left"], left)
+    assert main(["run", str(suite_path), "--plan", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "3 of 8 cells done" in text and "| m0.05 breakers" not in text and "| m0.05 oracle" in text
+    # a cell done with other code is left: the plan keys cells as the run does
+    monkeypatch.setattr(runner, "cell_code_version", lambda cell, case: "other code")
+    assert not plan.plan(load_suite(str(suite_path)), out)["done"].any()
+
+
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
