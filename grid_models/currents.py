@@ -1,0 +1,172 @@
+"""Branch currents at PMU buses, from a simulated trajectory's bus voltages.
+
+A PMU at a bus measures, besides the bus voltage, the current phasor of each line or transformer
+leaving that bus (a substation PMU's current channels). This module gives the true phasors and
+their IEEE C37.118.1 errors; the PMU channel option that feeds them to the estimators is not
+built yet (docs/kalman.md, "Observability and failures": why the DAE estimator needs them below
+10 PMUs).
+
+The current leaving bus ``b`` into branch k, in the topology of each frame, is the branch's
+two-port (pi model, taps and phase shift included; :func:`dsebench.grid_models.network.branch_admittances`)
+
+    I_from = Yff V_from + Yft V_to,     I_to = Ytf V_from + Ytt V_to,
+
+p.u. on the system base. A frame at time t is in the topology of the interval ending at t (the
+simulator's convention: the sample at ``t_fault`` is the last pre-fault one). While a line fault
+is on, the faulted line is two sections meeting at the fault node n, whose voltage follows from
+the node's own balance (no injection there):
+
+    V_n = (y1 V_from + y2 V_to) / (y1 + y2 + y1sh + y2sh + 1/z_f),
+
+with y1 = 1/(a (r + jx)), y1sh = j a b/2 (the section from the from-bus, a the fault location)
+and y2, y2sh those of the other section, the line's end shunts staying at its ends, as
+:meth:`GridModel._augmented_admittance` builds them. So at every bus the currents of its
+branches, its loads' and shunts' currents and its machines' injections balance to rounding
+(``tests/test_currents.py``).
+
+Channels, per PMU bus and branch, in the order of :func:`branches_at`: ``I_BB_NAME``, the
+magnitude (p.u., system base), and ``phi_BB_NAME``, the angle (degrees, the frame of the bus
+angles theta), NAME the branch's name (``16-17``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .dynamics import GridModel, Topology
+from .errors import DsebenchError
+from .network import branch_admittances
+from .pmu import C37_EPS
+
+#: a current channel meets the 1 % TVE bound from 10 % of its rating up (IEEE C37.118.1): below
+#: this magnitude (p.u., system base) its error is that of a current of this magnitude
+I_MIN_PU = 0.1
+
+
+def branches_at(model: GridModel, buses, outages=()) -> list[tuple[int, str, str]]:
+    """``(bus, branch name, end)`` of every branch in service at each of ``buses`` (in that order,
+    then the case's branch order), ``end`` "from" or "to": the side of the branch at that bus.
+    ``outages``: branch names out of service for the whole run (a scenario's configuration)."""
+    out = model.check_outages(outages)
+    rows = []
+    for b in buses:
+        if int(b) not in model.bus_pos:
+            raise DsebenchError(f"bus {b} is not a bus of the case")
+        for name, br in zip(model.branch_names, model.case.branches):
+            if not br.in_service or name in out:
+                continue
+            if br.from_bus == int(b):
+                rows.append((int(b), name, "from"))
+            elif br.to_bus == int(b):
+                rows.append((int(b), name, "to"))
+    return rows
+
+
+def channel_names(rows) -> list[str]:
+    """``I_BB_NAME`` then ``phi_BB_NAME`` for each ``(bus, name, end)`` of :func:`branches_at`."""
+    return [f"{kind}_{b:02d}_{name}" for b, name, _ in rows for kind in ("I", "phi")]
+
+
+def _topology_at(segments, t: float) -> Topology:
+    """The topology of the interval ending at t (at an event time, the one before it)."""
+    topo = segments[0][1]
+    for start, seg in segments[1:]:
+        if t > start + 1e-9:
+            topo = seg
+    return topo
+
+
+def _two_port(model: GridModel, name: str):
+    """(from position, to position, Yff, Yft, Ytf, Ytt) of branch ``name`` in service."""
+    import dataclasses
+
+    k = model.branch_names.index(name)
+    br = dataclasses.replace(model.case.branches[k], in_service=True)
+    f, t, yff, yft, ytf, ytt = branch_admittances(dataclasses.replace(model.case, branches=[br]))
+    return int(f[0]), int(t[0]), yff[0], yft[0], ytf[0], ytt[0]
+
+
+def pi_currents(model: GridModel, rows, v) -> np.ndarray:
+    """(B, c) complex: the two-port current of each ``(bus, branch, end)`` of :func:`branches_at`
+    at bus voltage phasors ``v`` (B, n_bus), every branch in service and unfaulted."""
+    v = np.asarray(v, dtype=complex)
+    cols = []
+    for _, name, end in rows:
+        f, t, yff, yft, ytf, ytt = _two_port(model, name)
+        cols.append(yff * v[:, f] + yft * v[:, t] if end == "from" else ytf * v[:, f] + ytt * v[:, t])
+    return np.stack(cols, axis=1) if cols else np.zeros((v.shape[0], 0), complex)
+
+
+def _faulted_line_currents(model: GridModel, fault, v):
+    """(I leaving the from-bus, I leaving the to-bus) (T,) of a line with a fault on it."""
+    br = model._branch_by_name[fault.branch]
+    f, t = model.bus_pos[br.from_bus], model.bus_pos[br.to_bus]
+    a = fault.location
+    y1, y2 = 1.0 / (complex(br.r_pu, br.x_pu) * a), 1.0 / (complex(br.r_pu, br.x_pu) * (1.0 - a))
+    y1sh, y2sh = 0.5j * br.b_pu * a, 0.5j * br.b_pu * (1.0 - a)
+    vf, vt = v[:, f], v[:, t]
+    vn = (y1 * vf + y2 * vt) / (y1 + y2 + y1sh + y2sh + 1.0 / complex(fault.z_pu))
+    i_from = (y1 + y1sh) * vf - y1 * vn + complex(br.shunt_from_pu) * vf
+    i_to = (y2 + y2sh) * vt - y2 * vn + complex(br.shunt_to_pu) * vt
+    return i_from, i_to
+
+
+def branch_currents(model: GridModel, scenario, times, v, buses) -> tuple[np.ndarray, list]:
+    """The current phasors (T, c) complex leaving each PMU bus into each of its branches, and the
+    rows ``(bus, branch, end)`` of :func:`branches_at` they follow.
+
+    ``scenario``: a :class:`dsebench.grid_models.simulate.Scenario` (its configuration, fault and
+    clearing); ``times`` (T,) s; ``v`` (T, n_bus) the bus voltage phasors (V e^{j theta}, buses in
+    ``model.case.buses`` order) of the grid the scenario ran on, which ``model`` must be. A branch
+    out of service in a frame (opened at clearing) carries zero current there."""
+    times = np.asarray(times, dtype=float)
+    v = np.asarray(v, dtype=complex)
+    if v.ndim != 2 or v.shape != (len(times), model.n_bus):
+        raise DsebenchError(f"bus voltages of shape {v.shape} do not match {len(times)} frames x {model.n_bus} buses")
+    rows = branches_at(model, buses, scenario.outages)
+    segs = scenario.segments()
+    topo = [_topology_at(segs, t) for t in times]
+    out = np.zeros((len(times), len(rows)), complex)
+    normal = pi_currents(model, rows, v)
+    for j, (_, name, end) in enumerate(rows):
+        for i, tp in enumerate(topo):
+            if name in tp.outages:
+                continue
+            if tp.fault is not None and tp.fault.branch == name:
+                i_from, i_to = _faulted_line_currents(model, tp.fault, v[i:i + 1])
+                out[i, j] = (i_from if end == "from" else i_to)[0]
+            else:
+                out[i, j] = normal[i, j]
+    return out, rows
+
+
+def c37_118_current_sigma(i, i_min: float = I_MIN_PU) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma of the magnitude, p.u.; sigma of the angle, degrees) of current phasors ``i`` under
+    the C37.118.1 error model of :mod:`dsebench.grid_models.pmu` (1 % TVE at 3 sigma:
+    eps = 0.01 / (3 sqrt 2) per component), a current below ``i_min`` measured as well as one of
+    ``i_min``: eps max(|i|, i_min) and eps max(1, i_min / |i|) rad."""
+    if not i_min > 0:
+        raise DsebenchError(f"the smallest rated current i_min = {i_min} p.u. must be > 0")
+    mag = np.abs(np.asarray(i))
+    floor = np.maximum(mag, i_min)
+    with np.errstate(divide="ignore"):
+        ang = np.where(mag > 0, C37_EPS * floor / np.where(mag > 0, mag, 1.0), math.pi)
+    return C37_EPS * floor, np.rad2deg(np.minimum(ang, math.pi))
+
+
+def measure_currents(i, *, seed: int = 0, i_min: float = I_MIN_PU) -> np.ndarray:
+    """Current channels (T, 2c), ``[|I|, angle deg]`` per branch, with C37.118.1 errors drawn from
+    their own stream (``np.random.default_rng([seed, 0xC37, 0x1])``: the voltage channels' errors
+    are unchanged by adding currents). An open branch's channels are NaN (nothing to measure)."""
+    i = np.asarray(i, dtype=complex)
+    s_mag, s_ang = c37_118_current_sigma(i, i_min)
+    rng = np.random.default_rng([seed, 0xC37, 0x1])
+    mag = np.abs(i) + rng.standard_normal(i.shape) * s_mag
+    ang = np.angle(i, deg=True) + rng.standard_normal(i.shape) * s_ang
+    open_ = i == 0
+    mag[open_], ang[open_] = np.nan, np.nan
+    out = np.empty(i.shape[:-1] + (2 * i.shape[-1],))
+    out[..., 0::2], out[..., 1::2] = mag, ang
+    return out
