@@ -45,17 +45,17 @@ from .pmu import C37_EPS
 I_MIN_PU = 0.1
 
 
-def branches_at(model: GridModel, buses, outages=()) -> list[tuple[int, str, str]]:
-    """``(bus, branch name, end)`` of every branch in service at each of ``buses`` (in that order,
-    then the case's branch order), ``end`` "from" or "to": the side of the branch at that bus.
-    ``outages``: branch names out of service for the whole run (a scenario's configuration)."""
-    out = model.check_outages(outages)
+def branches_at(model: GridModel, buses) -> list[tuple[int, str, str]]:
+    """``(bus, branch name, end)`` of every branch of the case at each of ``buses`` (in that order,
+    then the case's branch order), ``end`` "from" or "to": the side of the branch at that bus. A
+    branch in service in the case has its current channels whatever the configuration: a PMU is
+    wired to the line terminal, and reads no current while the line is open."""
     rows = []
     for b in buses:
         if int(b) not in model.bus_pos:
             raise DsebenchError(f"bus {b} is not a bus of the case")
         for name, br in zip(model.branch_names, model.case.branches):
-            if not br.in_service or name in out:
+            if not br.in_service:
                 continue
             if br.from_bus == int(b):
                 rows.append((int(b), name, "from"))
@@ -120,19 +120,21 @@ def branch_currents(model: GridModel, scenario, times, v, buses) -> tuple[np.nda
     ``scenario``: a :class:`dsebench.grid_models.simulate.Scenario` (its configuration, fault and
     clearing); ``times`` (T,) s; ``v`` (T, n_bus) the bus voltage phasors (V e^{j theta}, buses in
     ``model.case.buses`` order) of the grid the scenario ran on, which ``model`` must be. A branch
-    out of service in a frame (opened at clearing) carries zero current there."""
+    out of service in a frame (in the scenario's configuration, or opened at clearing) carries zero
+    current there."""
     times = np.asarray(times, dtype=float)
     v = np.asarray(v, dtype=complex)
     if v.ndim != 2 or v.shape != (len(times), model.n_bus):
         raise DsebenchError(f"bus voltages of shape {v.shape} do not match {len(times)} frames x {model.n_bus} buses")
-    rows = branches_at(model, buses, scenario.outages)
+    rows = branches_at(model, buses)
+    configuration = model.check_outages(scenario.outages)
     segs = scenario.segments()
     topo = [_topology_at(segs, t) for t in times]
     out = np.zeros((len(times), len(rows)), complex)
     normal = pi_currents(model, rows, v)
     for j, (_, name, end) in enumerate(rows):
         for i, tp in enumerate(topo):
-            if name in tp.outages:
+            if name in tp.outages or name in configuration:
                 continue
             if tp.fault is not None and tp.fault.branch == name:
                 i_from, i_to = _faulted_line_currents(model, tp.fault, v[i:i + 1])
@@ -140,6 +142,42 @@ def branch_currents(model: GridModel, scenario, times, v, buses) -> tuple[np.nda
             else:
                 out[i, j] = normal[i, j]
     return out, rows
+
+
+def trajectory_currents(model: GridModel, scenario, times, X, variable_names, buses) -> tuple[np.ndarray, list]:
+    """:func:`branch_currents` from a full-state trajectory ``X`` (T, n_vars), whose ``V_BB`` (p.u.)
+    and ``theta_BB`` (degrees) columns give every bus's voltage phasor (a dataset row or a world's)."""
+    pos = {n: i for i, n in enumerate(variable_names)}
+    try:
+        cv = [pos[f"V_{b.number:02d}"] for b in model.case.buses]
+        ct = [pos[f"theta_{b.number:02d}"] for b in model.case.buses]
+    except KeyError as exc:
+        raise DsebenchError(f"the trajectory has no variable {exc.args[0]}: it is not of this case's buses") from None
+    X = np.asarray(X, dtype=np.float64)
+    return branch_currents(model, scenario, times, X[:, cv] * np.exp(1j * np.deg2rad(X[:, ct])), buses)
+
+
+def dataset_currents(ds, buses, index=None, world=None) -> tuple[np.ndarray, list]:
+    """The current phasors (n, T, c) of dataset scenarios, with the rows of :func:`branches_at`.
+
+    Without ``world``: the rows ``index`` (default all) of ``ds`` (a :class:`~dsebench.grid_models.dataset.Dataset`),
+    on the design model. With ``world`` (a :class:`~dsebench.grid_models.worlds.World` of ``ds``):
+    its rows, each on its own true grid, for the dataset scenarios ``world.index`` (``index``, if
+    given, selects among those rows)."""
+    from .io import load_case
+
+    scenarios = ds.scenario_list()
+    if world is None:
+        model = GridModel(load_case(ds.manifest["spec"]["case"]))
+        rows_idx = np.arange(len(scenarios)) if index is None else np.asarray(index)
+        items = [(model, int(r), ds.X[int(r)]) for r in rows_idx]
+    else:
+        picks = np.arange(len(world.index)) if index is None else np.asarray(index)
+        items = [(world.grid_model(int(i)), int(world.index[int(i)]), world.X[int(i)]) for i in picks]
+    out, rows = [], branches_at(items[0][0], buses) if items else []
+    for model, sid, X in items:
+        out.append(trajectory_currents(model, scenarios[sid], ds.t, X, ds.variable_names, buses)[0])
+    return (np.stack(out) if out else np.zeros((0, len(ds.t), len(rows)), complex)), rows
 
 
 def c37_118_current_sigma(i, i_min: float = I_MIN_PU) -> tuple[np.ndarray, np.ndarray]:

@@ -83,4 +83,24 @@ def test_bad_input_is_named():
     with pytest.raises(DsebenchError, match="i_min"):
         currents.c37_118_current_sigma(np.ones(2), i_min=0.0)
     with pytest.raises(DsebenchError, match="unknown branch"):
-        currents.branches_at(model, [16], outages=["16-99"])
+        currents.branch_currents(model, Scenario(outages=("16-99",)), np.zeros(1), np.ones((1, 39)), [16])
+    with pytest.raises(DsebenchError, match="no variable V_01"):
+        currents.trajectory_currents(model, Scenario(), np.zeros(1), np.ones((1, 3)), ["a", "b", "c"], [16])
+
+
+def test_a_datasets_and_a_worlds_currents_balance_on_the_grid_each_row_ran_on(tmp_path):
+    from dsebench.grid_models.dataset import build_dataset, preset_spec
+    from dsebench.grid_models.worlds import build_world
+
+    ds = build_dataset(preset_spec("small"), tmp_path / "small", n_jobs=1, progress=False)
+    world = build_world(ds, 0.05, seed=0, split="test", n_jobs=1, progress=False)
+    # buses 17 and 14 have neither load nor machine: their branches' currents sum to zero, in every
+    # configuration (a line out of service reads zero) and while a fault is on any line
+    for i, rows in (currents.dataset_currents(ds, [17, 14]), currents.dataset_currents(ds, [17, 14], world=world)):
+        assert i.shape[:2] in ((ds.X.shape[0], len(ds.t)), (len(world.index), len(ds.t)))
+        at17 = np.array([r[0] == 17 for r in rows])
+        for part in (at17, ~at17):
+            total = np.abs(i[:, :, part].sum(axis=2))
+            # float32 trajectories: the balance holds to their rounding, far below a current's C37.118 error
+            assert total.max() < 1e-4 * np.abs(i).max()
+    assert currents.dataset_currents(ds, [17], index=[0, 1])[0].shape[:2] == (2, len(ds.t))
