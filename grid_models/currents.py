@@ -130,17 +130,15 @@ def branch_currents(model: GridModel, scenario, times, v, buses) -> tuple[np.nda
     configuration = model.check_outages(scenario.outages)
     segs = scenario.segments()
     topo = [_topology_at(segs, t) for t in times]
-    out = np.zeros((len(times), len(rows)), complex)
-    normal = pi_currents(model, rows, v)
-    for j, (_, name, end) in enumerate(rows):
-        for i, tp in enumerate(topo):
+    out = pi_currents(model, rows, v)
+    for tp in {id(tp): tp for tp in topo}.values():  # each topology's frames at once
+        frames = np.array([x is tp for x in topo])
+        for j, (_, name, end) in enumerate(rows):
             if name in tp.outages or name in configuration:
-                continue
-            if tp.fault is not None and tp.fault.branch == name:
-                i_from, i_to = _faulted_line_currents(model, tp.fault, v[i:i + 1])
-                out[i, j] = (i_from if end == "from" else i_to)[0]
-            else:
-                out[i, j] = normal[i, j]
+                out[frames, j] = 0.0
+            elif tp.fault is not None and tp.fault.branch == name:
+                i_from, i_to = _faulted_line_currents(model, tp.fault, v[frames])
+                out[frames, j] = i_from if end == "from" else i_to
     return out, rows
 
 
