@@ -75,6 +75,23 @@ def read_sums(results_dir, key):
     return read_scenario_sums(results_dir, key)
 
 
+def _check_one_run(results_dir, est, layout, title, cells, sums) -> None:
+    """The cells of one estimator, layout and world are its seeds, scored on the same scenarios. Two
+    with one seed, or with other scenarios, are results of different runs (a results folder keeps the
+    cells of older code beside the new ones; a run's ``results.parquet`` lists only its own)."""
+    from dsebench.grid_models.errors import DsebenchError
+
+    where = f"{results_dir}: {est} at {layout} ({title})"
+    if cells["seed"].duplicated().any():
+        raise DsebenchError(f"{where} has {len(cells)} cells for seeds {sorted(cells['seed'].tolist())}: cells of "
+                            "different runs (OUT/cells keeps those of older code); rebuild the board from one run's "
+                            "results.parquet, or move the stale cells out")
+    ids = {tuple(np.asarray(s["ids"]).tolist()) for s in sums}
+    if len(ids) > 1:
+        raise DsebenchError(f"{where}: its seeds were scored on different test scenarios "
+                            f"({', '.join(str(len(i)) for i in sorted(ids, key=len))} of them): cells of different runs")
+
+
 def gather(df: pd.DataFrame, results_dir, *, n_resamples: int = 2000, seed: int = 0, titles=None) -> Evidence | None:
     """Intervals and verdicts of the results ``df`` from ``results_dir``'s per-scenario scores (None
     where the results kept none: they predate them). ``titles(point) -> str`` names a table as the
@@ -101,6 +118,7 @@ def gather(df: pd.DataFrame, results_dir, *, n_resamples: int = 2000, seed: int 
             for est, cells in at.groupby("estimator"):
                 keys = list(cells["key"])
                 sums = [s for s in (read_sums(results_dir, k) for k in keys) if s is not None]
+                _check_one_run(results_dir, est, lay, title, cells, sums)
                 ci = None
                 if sums and len(sums[0]["e2"]) >= stats.MIN_SCENARIOS:
                     ci = stats.pooled_interval(sums if len(sums) > 1 else sums[0], list(sums[0]["kinds"]),

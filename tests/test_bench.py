@@ -416,6 +416,30 @@ def test_plan_says_what_is_done_and_prices_the_rest_from_the_done_cells(tmp_path
     assert not plan.plan(load_suite(str(suite_path)), out)["done"].any()
 
 
+def test_a_board_from_cells_of_two_runs_is_refused_with_the_cells_named(tmp_path, capsys):
+    import shutil
+
+    suite_path, out = _suite(tmp_path), tmp_path / "res"
+    assert main(["run", str(suite_path), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json",
+                 "--only", "estimator=EKF,layout=A8"]) == 0
+    capsys.readouterr()
+    # a stale cell beside the new one: the same estimator, layout, world and seed under another key
+    # (what OUT/cells keeps after a code change), and report collecting every cell file
+    cell = sorted((out / "cells").glob("*.json"))[0]
+    row = json.loads(cell.read_text())
+    stale = "0" * 20
+    (out / "cells" / f"{stale}.json").write_text(json.dumps({**row, "key": stale}))
+    for ext in ("npz", "parquet"):
+        shutil.copy(out / "scores" / f"{row['key']}.{ext}", out / "scores" / f"{stale}.{ext}")
+    scores = pd.read_parquet(out / "scores" / f"{stale}.parquet")
+    scores.assign(key=stale).to_parquet(out / "scores" / f"{stale}.parquet", index=False)
+    (out / "results.parquet").unlink()
+    assert main(["report", str(out), "--leaderboards", str(tmp_path / "lb2")]) != 0
+    err = capsys.readouterr().err
+    assert "EKF at A8" in err and "cells of different runs" in err and "Traceback" not in err
+    assert not (tmp_path / "lb2" / "tiny.md").exists()
+
+
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
