@@ -376,6 +376,31 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_archive_pack(args) -> int:
+    import json as _json
+    from pathlib import Path
+
+    from dsebench.bench.archive import pack
+
+    out = Path(args.results)
+    cells = sorted((out / "cells").glob("*.json")) if out.is_dir() else []
+    # (no cells: pack says so before it writes anything)
+    dest = args.into or (f"runs/{_json.loads(cells[0].read_text())['suite']}" if cells else "runs")
+    counts = pack(out, dest)
+    print(f"{counts['cells']} cells packed into {dest} ({counts['kept']} already there), "
+          f"{counts['curves']} learning curves, {counts['samples']} reconstruction samples")
+    return 0
+
+
+def cmd_archive_unpack(args) -> int:
+    from dsebench.bench.archive import unpack
+
+    counts = unpack(args.packed, args.out)
+    print(f"{counts['cells']} cells unpacked into {args.out} ({counts['kept']} already there), "
+          f"{counts['curves']} learning curves, {counts['samples']} reconstruction samples")
+    return 0
+
+
 def cmd_compare(args) -> int:
     from dsebench.bench.compare import compare, parse_rules, read_results
 
@@ -557,6 +582,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", help="suite name for the file names (default: from the results)")
     p.add_argument("--leaderboards", help="output directory (default leaderboards/)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("archive", help="a results folder in the compact form a repository keeps, and back",
+                       description="Pack a results folder's cells, per-scenario scores and learning curves into the "
+                                   "compact form a repository keeps (runs/SUITE: docs/suites.md, 'Running a long "
+                                   "board across sessions'), or unpack one into a results folder that 'dsebench run "
+                                   "--out' resumes and 'dsebench report' reads. Both only add what is missing.")
+    asub = p.add_subparsers(dest="subcommand", metavar="SUBCOMMAND", required=True)
+    q = asub.add_parser("pack", help="add a results folder's cells to a packed run",
+                        description="Add the cells of a results folder that the packed run lacks.")
+    q.add_argument("results", help="results directory (dsebench run --out)")
+    q.add_argument("--into", help="packed run (default runs/SUITE, SUITE from the cells)")
+    q.set_defaults(func=cmd_archive_pack)
+    q = asub.add_parser("unpack", help="write a packed run's cells into a results folder",
+                        description="Write the cells of a packed run that the results folder lacks.")
+    q.add_argument("packed", help="packed run, e.g. runs/realistic")
+    q.add_argument("--out", required=True, help="results directory to write (dsebench run --out, dsebench report)")
+    q.set_defaults(func=cmd_archive_unpack)
 
     p = sub.add_parser("compare", help="compare two results tables; non-zero exit on a regression",
                        description="Compare two results tables cell by cell; with --fail-on, exit 1 when a metric "

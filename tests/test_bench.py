@@ -416,6 +416,44 @@ def test_plan_says_what_is_done_and_prices_the_rest_from_the_done_cells(tmp_path
     assert not plan.plan(load_suite(str(suite_path)), out)["done"].any()
 
 
+def test_a_packed_run_unpacks_into_the_same_board(tmp_path, capsys):
+    """runs/SUITE, the form a repository keeps of a board run across sessions: the cells byte for
+    byte, the scores and sums in float32; unpacked, the runner's own files and the same board."""
+    suite_path, out, packed, back = _suite(tmp_path), tmp_path / "res", tmp_path / "runs" / "tiny", tmp_path / "back"
+    assert main(["archive", "pack", str(out), "--into", str(packed)]) == 2  # nothing there: says so
+    assert str(out) in capsys.readouterr().err and not packed.exists()
+    assert main(["run", str(suite_path), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json",
+                 "--only", "estimator=EKF"]) == 0
+    capsys.readouterr()
+    cells = sorted((out / "cells").glob("*.json"))
+    assert main(["archive", "pack", str(out), "--into", str(packed)]) == 0
+    assert f"{len(cells)} cells packed" in capsys.readouterr().out
+    assert main(["archive", "pack", str(out), "--into", str(packed)]) == 0  # only what is missing is added
+    assert "0 cells packed" in capsys.readouterr().out
+    scored = [c.stem for c in cells if (out / "scores" / f"{c.stem}.npz").exists()]
+    assert scored and not list(packed.glob("**/fits"))
+    assert main(["archive", "unpack", str(packed), "--out", str(back)]) == 0
+    for c in cells:
+        assert (back / "cells" / c.name).read_bytes() == c.read_bytes()
+    for key in scored:
+        a, b = runner.read_scenario_sums(out, key), runner.read_scenario_sums(back, key)
+        assert set(a) == set(b) and np.array_equal(a["ids"], b["ids"]) and list(a["kinds"]) == list(b["kinds"])
+        for k in ("e2", "x2", "dx2"):
+            assert b[k].dtype == np.float64 and np.allclose(a[k], b[k], rtol=1e-6, atol=0)
+        ta, tb = (pd.read_parquet(d / "scores" / f"{key}.parquet") for d in (out, back))
+        assert list(ta.columns) == list(tb.columns) and (ta.dtypes == tb.dtypes).all()
+        pd.testing.assert_frame_equal(ta, tb, rtol=1e-6)
+    (out / "run_command.txt").unlink()  # a piece's command is not packed: the board of pieces names the suite's
+    assert main(["report", str(out), "--leaderboards", str(tmp_path / "lb1")]) == 0
+    assert main(["report", str(back), "--leaderboards", str(tmp_path / "lb2")]) == 0
+    assert (tmp_path / "lb1" / "tiny.md").read_text() == (tmp_path / "lb2" / "tiny.md").read_text()
+    # a packed cell whose world's truth energies are missing is named, not a traceback
+    next((packed / "sums").glob("x2-*.npz")).unlink()
+    assert main(["archive", "unpack", str(packed), "--out", str(tmp_path / "again")]) == 2
+    err = capsys.readouterr().err
+    assert "truth energies" in err and "Traceback" not in err
+
+
 def test_a_board_from_cells_of_two_runs_is_refused_with_the_cells_named(tmp_path, capsys):
     import shutil
 
