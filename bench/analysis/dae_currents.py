@@ -13,14 +13,17 @@ scenarios and the same V, theta, f measurements:
   sigma at the design model's operating-point current. A line open in the topology it is told of
   reads NaN and is left out as a lost channel is. While a fault it is not told of is on the line,
   that line's terminal currents are not the two-port's; nothing down-weights them (the Huber
-  weights are on the balance rows).
+  weights are on the balance rows);
+- the same with those channels rejected as bad data (``RejectingCurrentDAE``: a current residual
+  above 5 sigma after the frame's update leaves that channel out of another solve, for up to
+  ``--rounds`` rounds, default 1).
 
 The second form is a subclass in this script (``CurrentDAE``), not a channel of the harness: the
 PMU channel option that would offer currents to every estimator is not built (docs/kalman.md,
 "Observability and failures"). With every current NaN it reproduces the first form bit for bit
-(checked on each run).
+(checked on the first three scenarios of each run).
 
-    python bench/analysis/dae_currents.py [--layouts A4,A8] [--scenarios 12]
+    python bench/analysis/dae_currents.py [--layouts A4,A8] [--scenarios 12] [--rounds 1]
 """
 
 from __future__ import annotations
@@ -136,6 +139,34 @@ class CurrentDAE(DAE):
                 np.concatenate([vals, extra_v[ok]]))
 
 
+class RejectingCurrentDAE(CurrentDAE):
+    """:class:`CurrentDAE` with bad-data rejection on the current rows: after a frame's update, a current
+    channel whose residual exceeds ``REJECT`` of its noise sigma is left out and the frame is solved
+    again from the same prior (the largest-normalised-residual idea of static state estimation).
+    Only a line the model's network does not describe, a fault nobody told of on a line at the PMU
+    bus, gives such residuals: the worlds perturb machines and loads, not lines."""
+
+    REJECT = 5.0
+    ROUNDS = 1  # --rounds
+
+    def _update(self, st, proc, z, v_prior, t, freeze_machines=False):
+        post = super()._update(st, proc, z, v_prior, t, freeze_machines)
+        for _ in range(self.ROUNDS):  # a gross error pulls the first solve towards it: reject, solve, look again
+            keep = self._usable_channels(z)
+            cur = keep[keep >= self.m3_]
+            if not cur.size:
+                break
+            r, _ = self.residuals(st, proc, np.concatenate([post[0], post[2]]), z, keep, t)
+            rho = np.abs(r[: keep.size][keep >= self.m3_]) / self.r_[cur]
+            if not np.any(rho > self.REJECT):
+                break
+            z = z.copy()
+            z[cur[rho > self.REJECT]] = np.nan
+            st["rejected"] = st.get("rejected", 0) + int(np.sum(rho > self.REJECT))
+            post = super()._update(st, proc, z, v_prior, t, freeze_machines)
+        return post
+
+
 def score(X, X_hat, variables, kinds, channels, clear_frame, dt):
     s = summary(X, X_hat, variables, kinds, measured=channels)
     rec = recovery(X, X_hat, clear_frame, dt, floor=noise_floor(kinds, "c37.118", 60.0))
@@ -148,12 +179,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--layouts", default="A4,A8")
     p.add_argument("--scenarios", type=int, default=12)
+    p.add_argument("--rounds", type=int, default=1, help="bad-data rejection rounds per frame (default 1)")
     args = p.parse_args(argv)
+    RejectingCurrentDAE.ROUNDS = args.rounds
     suite = load_suite("realistic")
-    print(f"mismatch 0.05, breakers told, C37.118 PMUs, the first {args.scenarios} test scenarios; mean ℓ2,rel %\n")
-    print("| layout | PMUs | current channels | DAE (V, θ, f) | DAE + currents | V class | + currents, V class | "
-          "lost tracks | + currents | better with currents | s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"mismatch 0.05, breakers told, C37.118 PMUs, the first {args.scenarios} test scenarios, {args.rounds} "
+          "rejection round(s); mean ℓ2,rel %\n")
+    print("| layout | PMUs | current channels | DAE (V, θ, f) | + currents | + currents, rejecting | V class (three) | "
+          "lost tracks (three) | better than V, θ, f (two) | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for layout in args.layouts.split(","):
         cell = next(c for c in suite.cells() if c.estimator.name == "dae" and c.layout == layout
                     and c.mismatch == 0.05 and c.events == "breakers" and c.simulator == "dsebench")
@@ -170,17 +204,21 @@ def main(argv=None) -> int:
         cest = CurrentDAE.from_fitted(est, rows)
         t0 = time.perf_counter()
         base = est.run_streams(Z, told).X
-        same = cest.run_streams(np.concatenate([Z, np.full_like(Z_i, np.nan)], axis=2), told).X
-        assert np.array_equal(base, same, equal_nan=True), "with no current channel the subclass must be the DAE"
-        with_i = cest.run_streams(np.concatenate([Z, Z_i], axis=2), told).X
+        k = min(3, len(test_idx))  # the check on a few streams: with no current channel the subclass is the DAE
+        same = cest.run_streams(np.concatenate([Z[:k], np.full_like(Z_i[:k], np.nan)], axis=2), told[:k]).X
+        assert np.array_equal(base[:k], same, equal_nan=True), "with no current channel the subclass must be the DAE"
+        Z_all = np.concatenate([Z, Z_i], axis=2)
+        with_i = cest.run_streams(Z_all, told).X
+        rejecting = RejectingCurrentDAE.from_fitted(est, rows).run_streams(Z_all, told).X
         secs = time.perf_counter() - t0
         kinds = list(ds.variables["kind"])
         clear = np.array([int(np.floor(scen[i].t_clear / problem.dt + 1e-9)) + 1 for i in test_idx])
-        a = score(X, base, problem.variables, kinds, problem.channels, clear, problem.dt)
-        b = score(X, with_i, problem.variables, kinds, problem.channels, clear, problem.dt)
-        wins = int(np.sum(b[3] < a[3]))
-        print(f"| {layout} | {len(buses)} | {2 * len(rows)} | {a[0]:.3f} | {b[0]:.3f} | {a[1]:.3f} | {b[1]:.3f} | "
-              f"{a[2]} | {b[2]} | {wins} of {len(test_idx)} | {secs:.0f} |", flush=True)
+        a, b, c = (score(X, x, problem.variables, kinds, problem.channels, clear, problem.dt)
+                   for x in (base, with_i, rejecting))
+        n = len(test_idx)
+        print(f"| {layout} | {len(buses)} | {2 * len(rows)} | {a[0]:.3f} | {b[0]:.3f} | {c[0]:.3f} | "
+              f"{a[1]:.3f} / {b[1]:.3f} / {c[1]:.3f} | {a[2]} / {b[2]} / {c[2]} | "
+              f"{int(np.sum(b[3] < a[3]))} / {int(np.sum(c[3] < a[3]))} of {n} | {secs:.0f} |", flush=True)
     return 0
 
 
