@@ -57,6 +57,9 @@ def pooled_interval(sums, kinds, *, statistic="l2rel", confidence=0.95, n_resamp
     per_seed = list(sums) if isinstance(sums, (list, tuple)) else [sums]
     n = len(per_seed[0]["e2"])
     _check_n(n, "an interval")
+    if not any(np.any(np.asarray(s["e2"]) != 0) for s in per_seed):
+        return 0.0, 0.0  # an exact estimate (the SVD floor with its full basis): every resample scores 0,
+        # where the BCa interval of a constant is undefined (scipy warns and gives NaN)
     rng = np.random.default_rng(seed)
     if len(per_seed) == 1:
         s = per_seed[0]

@@ -103,6 +103,17 @@ def test_the_interval_is_seeded_and_resamples_seeds_too():
     assert lo < np.mean([pooled(s, KINDS)["l2rel"], pooled(other, KINDS)["l2rel"]]) < hi
 
 
+def test_an_exact_estimate_has_the_interval_zero_to_zero_without_a_warning():
+    import warnings
+
+    X, _ = _data(n=8)
+    s = scenario_sums(X, X.copy())  # no error anywhere: the SVD floor with its full basis
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert stats.pooled_interval(s, KINDS, seed=0) == (0.0, 0.0)
+        assert stats.pooled_interval([s, s], KINDS, n_resamples=200, seed=0) == (0.0, 0.0)
+
+
 def test_wilcoxon_and_holm_equal_scipys_and_a_hand_worked_example():
     rng = np.random.default_rng(2)
     a = rng.uniform(1, 2, 30)
