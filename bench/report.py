@@ -14,7 +14,7 @@ from . import plots
 from .compare import read_results
 from .evidence import gather
 from .leaderboard import render, render_detail
-from .runner import read_curves
+from .runner import FLOOR_NAME, SIM_GAP_NAME, read_curves
 
 #: where boards go by default: leaderboards/ of the working folder, as results/ is (from the
 #: project root, its committed boards; elsewhere, a user's own folder, never the installed package)
@@ -59,7 +59,7 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
     that called this: a ``dsebench run`` is recorded beside the results, so that a leaderboard
     rebuilt later by ``dsebench report`` still names the run that reproduces its numbers."""
     results_dir = Path(results_dir)
-    df = _in_suite_order(read_results(results_dir), suite_name)
+    df = _in_suite_order(_one_reference_per_point(read_results(results_dir)), suite_name)
     cells = df[df["estimator_name"] != "svd_floor"] if "estimator_name" in df.columns else df
     if not (cells["status"] == "ok").any():  # nothing to rank: say why instead of an empty board
         errors = df.loc[df["status"] == "error", "error"]
@@ -101,6 +101,30 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
                                                                     board=md.name)))
     atomic_write(md, lambda p: Path(p).write_text(text))
     return md
+
+
+_REFERENCE_NAMES = (FLOOR_NAME, SIM_GAP_NAME)  # rows that are references, not estimators
+_POINT = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
+          "dataset_hash"]
+
+
+def _one_reference_per_point(df: pd.DataFrame) -> pd.DataFrame:
+    """One SVD floor and sim-to-sim gap row per sweep point. They depend only on the world's test
+    states and the training split, but their keys name the whole package's code version, so a
+    results folder that pieces run with other code added to (``docs/suites.md``, "Running a long
+    board across sessions") holds one per version. Rows that agree are one; rows that disagree are
+    kept, and the board refuses them as cells of different runs (``bench/evidence.py``)."""
+    if "estimator_name" not in df.columns or "l2rel" not in df.columns:
+        return df
+    ref = df["estimator_name"].isin(_REFERENCE_NAMES)
+    cols = [c for c in _POINT if c in df.columns]
+    if not ref.any():
+        return df
+    part = df[ref]
+    spread = part.groupby(cols, dropna=False)["l2rel"].transform(lambda v: float(np.ptp(v.to_numpy(float))))
+    agree = np.isclose(spread, 0.0, rtol=0, atol=1e-12)
+    dup = part.duplicated(cols, keep="first") & agree
+    return df.drop(index=part.index[dup]).reset_index(drop=True)
 
 
 def _in_suite_order(df: pd.DataFrame, suite_name: str) -> pd.DataFrame:

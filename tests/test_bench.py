@@ -478,6 +478,38 @@ def test_a_board_from_cells_of_two_runs_is_refused_with_the_cells_named(tmp_path
     assert not (tmp_path / "lb2" / "tiny.md").exists()
 
 
+def test_floors_written_again_by_other_code_are_one_row_and_disagreeing_ones_are_refused(tmp_path, capsys):
+    """A results folder continued by a piece run with other code holds each SVD floor twice (its
+    key names the package's code version): one row on the board where they agree."""
+    import shutil
+
+    from dsebench.bench.report import _one_reference_per_point
+
+    suite_path, out = _suite(tmp_path), tmp_path / "res"
+    assert main(["run", str(suite_path), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json",
+                 "--only", "estimator=EKF,layout=A8"]) == 0
+    capsys.readouterr()
+    floors = sorted((out / "cells").glob("floor-*.json"))
+    assert floors
+    for i, f in enumerate(floors):  # the same floors under the keys another code version gives them
+        row = json.loads(f.read_text())
+        other = f"floor-{i:020d}"
+        (out / "cells" / f"{other}.json").write_text(json.dumps({**row, "key": other, "code_version": "other"}))
+        shutil.copy(out / "scores" / f"{row['key']}.npz", out / "scores" / f"{other}.npz")
+        pd.read_parquet(out / "scores" / f"{row['key']}.parquet").assign(key=other).to_parquet(
+            out / "scores" / f"{other}.parquet", index=False)
+    (out / "results.parquet").unlink()
+    assert main(["report", str(out), "--leaderboards", str(tmp_path / "lb2")]) == 0
+    df = _one_reference_per_point(read_results(out))
+    assert (df["estimator_name"] == "svd_floor").sum() == len(floors)
+    row = json.loads((out / "cells" / "floor-00000000000000000000.json").read_text())
+    (out / "cells" / "floor-00000000000000000000.json").write_text(json.dumps({**row, "l2rel": row["l2rel"] + 1}))
+    (out / "results.parquet").unlink()
+    capsys.readouterr()
+    assert main(["report", str(out), "--leaderboards", str(tmp_path / "lb3")]) != 0
+    assert "cells of different runs" in capsys.readouterr().err
+
+
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
