@@ -366,7 +366,7 @@ def cmd_report(args) -> int:
 
     results = Path(args.results)
     cells = sorted((results / "cells").glob("*.json")) if results.is_dir() else []
-    if results.is_dir() and cells and not (results / "results.parquet").exists():
+    if results.is_dir() and cells and (args.collect or not (results / "results.parquet").exists()):
         from dsebench.bench.runner import collect
 
         collect(results)
@@ -581,6 +581,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("results", help="results directory (with results.parquet or cells/)")
     p.add_argument("--suite", help="suite name for the file names (default: from the results)")
     p.add_argument("--leaderboards", help="output directory (default leaderboards/)")
+    p.add_argument("--collect", action="store_true",
+                   help="collect every cell of RESULTS/cells first (a folder that several runs, e.g. the pieces of "
+                        "a long board, wrote into: its results.parquet lists the last run's cells only)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("archive", help="a results folder in the compact form a repository keeps, and back",

@@ -510,6 +510,20 @@ def test_floors_written_again_by_other_code_are_one_row_and_disagreeing_ones_are
     assert "cells of different runs" in capsys.readouterr().err
 
 
+def test_report_collect_builds_the_board_of_every_piece_run_into_a_folder(tmp_path, capsys):
+    suite_path, out = _suite(tmp_path), tmp_path / "res"
+    for only in ("estimator=EKF,layout=A8,mismatch=0", "estimator=EKF,layout=A8,mismatch=0.05"):  # two pieces
+        assert main(["run", str(suite_path), "--out", str(out), "--leaderboards", str(tmp_path / "lb"), "--json",
+                     "--only", only]) == 0
+    capsys.readouterr()
+    worlds = lambda: set(read_results(out).query("estimator == 'EKF'")["mismatch"])  # noqa: E731
+    assert worlds() == {0.05}  # results.parquet: the last piece's cells
+    assert main(["report", str(out), "--collect", "--leaderboards", str(tmp_path / "lb2")]) == 0
+    assert worlds() == {0.0, 0.05}
+    board = (tmp_path / "lb2" / "tiny.md").read_text()
+    assert "the paper's world" in board and "mismatch 0.05" in board
+
+
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
