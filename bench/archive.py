@@ -8,9 +8,12 @@ writes it (``dsebench run --out OUT``) is too large to commit: each cell's per-s
 
 - ``cells/KEY.json``: the cell's row, byte for byte (its key names the code it ran);
 - ``scores/KEY.parquet``: its per-scenario, per-phase table, its scores in float32, zstd-encoded;
-- ``sums/KEY.npz``: its per-scenario sums in float32 (7 significant digits, where the boards print
-  3 or 4), compressed, the truth's energies ``x2`` stored once per world and test split in
-  ``sums/x2-HASH.npz`` (every cell of a world shares them);
+- ``sums/KEY.npz``: its per-scenario sums (``e2``, ``x2``, ``dx2``) in float32 (7 significant
+  digits, where the boards print 3 or 4), each array stored once by its content in
+  ``sums/a-HASH.npz`` (every cell of a world shares the truth's energies ``x2``, and an SVD floor's
+  sums are the same at every layout);
+- the SVD floor and sim-to-sim gap rows once per sweep point: a run of other code writes them again
+  under another key (it names the package's code version), with the same numbers;
 - ``curves/FIT.csv``: the learning curves, as they are;
 - ``samples/KEY.npz``: one test scenario's trajectories, only for the cells the reconstruction
   figure draws (the headline world at its sparsest layout).
@@ -53,12 +56,6 @@ def _copy(src: Path, dst: Path) -> bool:
     return True
 
 
-def _x2_name(ids, x2) -> str:
-    h = hashlib.sha256(np.ascontiguousarray(ids, dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(x2, dtype=np.float32).tobytes())
-    return f"x2-{h.hexdigest()[:16]}"
-
-
 def _sample_keys(out: Path, keys: list[str]) -> set[str]:
     """The cells the reconstruction figure draws: the headline world's, at its sparsest layout."""
     from .leaderboard import _layout_order
@@ -75,12 +72,45 @@ def _sample_keys(out: Path, keys: list[str]) -> set[str]:
     return set(world.loc[world["layout"] == sparsest, "key"].dropna())
 
 
+_REFERENCE = ("floor-", "gap-")  # the SVD floor and sim-to-sim gap rows: references, not estimators
+_POINT = ("estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
+          "dataset_hash")
+
+
+def _reference_point(path: Path):
+    """A reference row's sweep point and score: the same floor written again by a run of other code
+    (its key names the package's code version) is the same row, and is packed once."""
+    row = json.loads(path.read_text())
+    return tuple(json.dumps(row.get(k)) for k in _POINT), row.get("l2rel")
+
+
+def _put_array(dest: Path, array, dtype) -> str:
+    """Store ``array`` once by its content in ``dest/sums/a-HASH.npz``; its name, to refer to it by.
+    A floor's sums are the same at every layout of its world (they depend on the test states only)."""
+    a = np.ascontiguousarray(array, dtype=dtype)
+    name = f"a-{hashlib.sha256(a.tobytes() + str(a.shape).encode()).hexdigest()[:16]}"
+    if not (dest / SUMS / f"{name}.npz").exists():
+        atomic_write(dest / SUMS / f"{name}.npz", lambda q: _save_compressed(q, a=a))
+    return name
+
+
 def pack(out_dir, dest) -> dict:
     """Add the cells of the results folder ``out_dir`` that ``dest`` lacks, in the packed form.
     Returns the counts written: ``{"cells": n, "kept": n, "curves": n, "samples": n}``."""
     out, dest = Path(out_dir), Path(dest)
     cells = _cells(out, "a results folder of dsebench run")
-    new = [p for p in cells if not (dest / CELLS / p.name).exists()]
+    packed_refs = {_reference_point(p) for p in sorted((dest / CELLS).glob("*.json")) if p.name.startswith(_REFERENCE)} \
+        if (dest / CELLS).is_dir() else set()
+    new = []
+    for p in cells:
+        if (dest / CELLS / p.name).exists():
+            continue
+        if p.name.startswith(_REFERENCE):
+            point = _reference_point(p)
+            if point in packed_refs:
+                continue  # the same floor under another code version's key
+            packed_refs.add(point)
+        new.append(p)
     samples = _sample_keys(out, [p.stem for p in cells])
     n_samples = 0
     for p in new:  # scores and sums first, the cell last: a cell in dest always has its scores
@@ -96,13 +126,9 @@ def pack(out_dir, dest) -> dict:
             (dest / SUMS).mkdir(parents=True, exist_ok=True)
             with np.load(sums, allow_pickle=False) as z:
                 s = {k: z[k] for k in z.files}
-            x2 = _x2_name(s["ids"], s["x2"])
-            if not (dest / SUMS / f"{x2}.npz").exists():
-                atomic_write(dest / SUMS / f"{x2}.npz",
-                             lambda q: _save_compressed(q, x2=s["x2"].astype(np.float32)))
+            refs = {f"{k}_ref": np.array(_put_array(dest, s[k], np.float32)) for k in ("e2", "x2", "dx2")}
             atomic_write(dest / SUMS / f"{key}.npz", lambda q: _save_compressed(
-                q, ids=s["ids"], kinds=s["kinds"], n=s["n"], e2=s["e2"].astype(np.float32),
-                dx2=s["dx2"].astype(np.float32), x2_ref=np.array(x2)))
+                q, ids=s["ids"], kinds=s["kinds"], n=s["n"], **refs))
         if key in samples:
             src = out / SAMPLES / f"{key}.npz"
             if src.exists():
@@ -133,15 +159,16 @@ def unpack(dest, out_dir) -> dict:
         if (dest / SUMS / f"{key}.npz").exists():
             with np.load(dest / SUMS / f"{key}.npz", allow_pickle=False) as z:
                 s = {k: z[k] for k in z.files}
-            ref = dest / SUMS / f"{s['x2_ref']}.npz"
-            if not ref.exists():
-                raise DsebenchError(f"{dest / SUMS / (key + '.npz')}: its truth energies {ref.name} are missing")
-            with np.load(ref, allow_pickle=False) as z:
-                x2 = z["x2"]
+            arrays = {}
+            for k in ("e2", "x2", "dx2"):
+                ref = dest / SUMS / f"{s[k + '_ref']}.npz"
+                if not ref.exists():
+                    raise DsebenchError(f"{dest / SUMS / (key + '.npz')}: its sums {k} ({ref.name}) are missing")
+                with np.load(ref, allow_pickle=False) as z:
+                    arrays[k] = z["a"].astype(np.float64)
             (out / SCORES).mkdir(parents=True, exist_ok=True)
             atomic_write(out / SCORES / f"{key}.npz", lambda q: save_npz(
-                q, ids=s["ids"], kinds=s["kinds"], e2=s["e2"].astype(np.float64), x2=x2.astype(np.float64),
-                dx2=s["dx2"].astype(np.float64), n=s["n"]))
+                q, ids=s["ids"], kinds=s["kinds"], e2=arrays["e2"], x2=arrays["x2"], dx2=arrays["dx2"], n=s["n"]))
         n_samples += _copy(dest / SAMPLES / f"{key}.npz", out / SAMPLES / f"{key}.npz")
         _copy(p, out / CELLS / p.name)
     n_curves = sum(_copy(c, out / CURVES / c.name) for c in sorted((dest / CURVES).glob("*.csv"))) \

@@ -447,11 +447,12 @@ def test_a_packed_run_unpacks_into_the_same_board(tmp_path, capsys):
     assert main(["report", str(out), "--leaderboards", str(tmp_path / "lb1")]) == 0
     assert main(["report", str(back), "--leaderboards", str(tmp_path / "lb2")]) == 0
     assert (tmp_path / "lb1" / "tiny.md").read_text() == (tmp_path / "lb2" / "tiny.md").read_text()
-    # a packed cell whose world's truth energies are missing is named, not a traceback
-    next((packed / "sums").glob("x2-*.npz")).unlink()
+    # a packed cell whose sums are missing is named, not a traceback
+    for f in (packed / "sums").glob("a-*.npz"):
+        f.unlink()
     assert main(["archive", "unpack", str(packed), "--out", str(tmp_path / "again")]) == 2
     err = capsys.readouterr().err
-    assert "truth energies" in err and "Traceback" not in err
+    assert "its sums e2" in err and "Traceback" not in err
 
 
 def test_a_board_from_cells_of_two_runs_is_refused_with_the_cells_named(tmp_path, capsys):
