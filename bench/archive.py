@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from dsebench.grid_models.errors import DsebenchError
-from dsebench.grid_models.storage import atomic_write, save_npz
+from dsebench.grid_models.storage import _to_exact_path, atomic_write, save_npz
 
 CELLS, SCORES, SUMS, CURVES, SAMPLES = "cells", "scores", "sums", "curves", "samples"
 
@@ -56,32 +56,26 @@ def _copy(src: Path, dst: Path) -> bool:
     return True
 
 
-def _sample_keys(out: Path, keys: list[str]) -> set[str]:
-    """The cells the reconstruction figure draws: the headline world's, at its sparsest layout."""
-    from .leaderboard import _layout_order
-    from .plots import headline_world
+def _sample_keys(rows: pd.DataFrame) -> set[str]:
+    """The cells the reconstruction figure draws (the headline world's, at its sparsest layout)."""
+    from .plots import reconstruction_cells
 
-    rows = pd.DataFrame([json.loads((out / CELLS / f"{k}.json").read_text()) for k in keys])
-    if rows.empty or "layout" not in rows.columns or "status" not in rows.columns:
-        return set()
-    world = headline_world(rows[rows["status"] == "ok"]) if (rows["status"] == "ok").any() else rows.iloc[:0]
-    if world.empty:
-        return set()
-    order = _layout_order(world["layout"])
-    sparsest = ([lay for lay in order if "+" not in lay] or order)[-1]
-    return set(world.loc[world["layout"] == sparsest, "key"].dropna())
+    drawn = reconstruction_cells(rows) if {"layout", "status", "key"} <= set(rows.columns) else None
+    return set() if drawn is None else set(drawn[0]["key"])
 
 
-_REFERENCE = ("floor-", "gap-")  # the SVD floor and sim-to-sim gap rows: references, not estimators
-_POINT = ("estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
-          "dataset_hash")
-
-
-def _reference_point(path: Path):
+def _reference_point(row: dict):
     """A reference row's sweep point and score: the same floor written again by a run of other code
     (its key names the package's code version) is the same row, and is packed once."""
-    row = json.loads(path.read_text())
-    return tuple(json.dumps(row.get(k)) for k in _POINT), row.get("l2rel")
+    from .report import SWEEP_POINT
+
+    return tuple(json.dumps(row.get(k)) for k in SWEEP_POINT), row.get("l2rel")
+
+
+def _is_reference(row: dict) -> bool:
+    from .report import REFERENCE_NAMES
+
+    return row.get("estimator_name") in REFERENCE_NAMES
 
 
 def _put_array(dest: Path, array, dtype) -> str:
@@ -99,19 +93,20 @@ def pack(out_dir, dest) -> dict:
     Returns the counts written: ``{"cells": n, "kept": n, "curves": n, "samples": n}``."""
     out, dest = Path(out_dir), Path(dest)
     cells = _cells(out, "a results folder of dsebench run")
-    packed_refs = {_reference_point(p) for p in sorted((dest / CELLS).glob("*.json")) if p.name.startswith(_REFERENCE)} \
-        if (dest / CELLS).is_dir() else set()
+    rows = {p.stem: json.loads(p.read_text()) for p in cells}
+    packed = [json.loads(p.read_text()) for p in sorted((dest / CELLS).glob("*.json"))] if (dest / CELLS).is_dir() else []
+    packed_refs = {_reference_point(r) for r in packed if _is_reference(r)}
     new = []
     for p in cells:
         if (dest / CELLS / p.name).exists():
             continue
-        if p.name.startswith(_REFERENCE):
-            point = _reference_point(p)
+        if _is_reference(rows[p.stem]):
+            point = _reference_point(rows[p.stem])
             if point in packed_refs:
                 continue  # the same floor under another code version's key
             packed_refs.add(point)
         new.append(p)
-    samples = _sample_keys(out, [p.stem for p in cells])
+    samples = _sample_keys(pd.DataFrame(list(rows.values())))
     n_samples = 0
     for p in new:  # scores and sums first, the cell last: a cell in dest always has its scores
         key = p.stem
@@ -177,8 +172,7 @@ def unpack(dest, out_dir) -> dict:
 
 
 def _save_compressed(path, **arrays) -> None:
-    with open(path, "wb") as f:  # a file object: np.savez_compressed appends .npz to a bare name
-        np.savez_compressed(f, **arrays)
+    _to_exact_path(path, np.savez_compressed, **arrays)  # as storage.save_npz does for np.savez
 
 
 def _floats_as(frame: pd.DataFrame, old, new) -> pd.DataFrame:

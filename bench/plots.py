@@ -153,8 +153,9 @@ def distribution(df: pd.DataFrame, scores: pd.DataFrame | None, path: Path) -> P
     return _save(fig, path, dpi=100)
 
 
-def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Path, t=None) -> Path | None:
-    """One test fault: V, f, theta at buses 12, 16, 28, 39; omega, delta, psi's of G01 and G05."""
+def reconstruction_cells(df: pd.DataFrame):
+    """The cells :func:`reconstruction` draws, the layout it shows and the ensembles' unions beside
+    it: ``(rows, layout, unions)``, or None where the results have no scored cell."""
     df = headline_world(df)
     ok = df[(df["status"] == "ok") & df["key"].notna()]
     if ok.empty:
@@ -164,6 +165,15 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     # with it, the ensembles over unions of clusters that include it (the paper's mean reconstruction)
     in_union = ok["layout"].map(lambda lay: "+" in lay and layout in lay.split("+"))
     sub = ok[((ok["layout"] == layout) | in_union) & (ok["noise"] == ok["noise"].min())]
+    return sub, layout, sorted(set(sub.loc[in_union, "layout"]))
+
+
+def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Path, t=None) -> Path | None:
+    """One test fault: V, f, theta at buses 12, 16, 28, 39; omega, delta, psi's of G01 and G05."""
+    drawn = reconstruction_cells(df)
+    if drawn is None:
+        return None
+    sub, layout, unions = drawn
     panels = [f"{k}_{b}" for k in ("V", "f", "theta") for b in ("12", "16", "28", "39")] + \
         [f"{k}_{g}" for g in ("G01", "G05") for k in ("omega", "delta", "psi1d", "psi1q", "psi2q", "psifd")]
     names = list(variable_names)
@@ -187,7 +197,6 @@ def reconstruction(df: pd.DataFrame, results_dir: Path, variable_names, path: Pa
     for ax in axes.flat[len(panels):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    unions = sorted(set(sub.loc[in_union, "layout"]))
     fig.suptitle(f"Reconstruction of one test fault, layout {layout}"
                  + (f" (ensembles on {', '.join(unions)})" if unions else "") + f"; {_world_of(sub)}")
     fig.tight_layout()

@@ -103,8 +103,9 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
     return md
 
 
-_REFERENCE_NAMES = (FLOOR_NAME, SIM_GAP_NAME)  # rows that are references, not estimators
-_POINT = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
+REFERENCE_NAMES = (FLOOR_NAME, SIM_GAP_NAME)  # rows that are references, not estimators
+#: what makes two rows one: a reference row written again under another key is the same row
+SWEEP_POINT = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
           "dataset_hash"]
 
 
@@ -116,8 +117,8 @@ def _one_reference_per_point(df: pd.DataFrame) -> pd.DataFrame:
     kept, and the board refuses them as cells of different runs (``bench/evidence.py``)."""
     if "estimator_name" not in df.columns or "l2rel" not in df.columns:
         return df
-    ref = df["estimator_name"].isin(_REFERENCE_NAMES)
-    cols = [c for c in _POINT if c in df.columns]
+    ref = df["estimator_name"].isin(REFERENCE_NAMES)
+    cols = [c for c in SWEEP_POINT if c in df.columns]
     if not ref.any():
         return df
     part = df[ref]
