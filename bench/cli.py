@@ -328,7 +328,10 @@ def cmd_run(args) -> int:
         return _plan(suite, out, args)
     df = run_suite(suite, out, only=args.only, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
                    resume=args.resume, progress=not args.json)
-    md = write_report(out, suite.name, args.command_line, out_dir=args.leaderboards)
+    # a partial run (--only) never overwrites the suite's committed board in leaderboards/: unless
+    # told where, its board of what is there goes beside its cells
+    boards = args.leaderboards or (os.path.join(out, "leaderboards") if args.only else None)
+    md = write_report(out, suite.name, args.command_line, out_dir=boards)
     n_err = int((df["status"] == "error").sum())
     floors = int((df.get("estimator_name") == "svd_floor").sum()) if "estimator_name" in df.columns else 0
     n_cells = len(df) - floors
@@ -569,7 +572,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true",
                    help="continue a run in --out (the default: cells already there are never recomputed)")
     p.add_argument("--out", help="results directory (default results/SUITE)")
-    p.add_argument("--leaderboards", help="where the leaderboard and plots go (default leaderboards/)")
+    p.add_argument("--leaderboards", help="where the leaderboard and plots go (default leaderboards/; "
+                                          "with --only, OUT/leaderboards)")
     p.add_argument("--json", action="store_true", help="print a JSON summary, no progress bars")
     p.add_argument("--plan", action="store_true",
                    help="run nothing: say which cells of the suite (or --only) are done in --out, and what the "

@@ -416,6 +416,16 @@ def test_plan_says_what_is_done_and_prices_the_rest_from_the_done_cells(tmp_path
     assert not plan.plan(load_suite(str(suite_path)), out)["done"].any()
 
 
+def test_a_partial_run_keeps_its_board_beside_its_cells(tmp_path, monkeypatch, capsys):
+    """run --only without --leaderboards must not overwrite the suite's board in leaderboards/ with
+    a board of a few cells: it goes to OUT/leaderboards."""
+    suite_path, out = _suite(tmp_path), tmp_path / "res"
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(suite_path), "--out", str(out), "--json", "--only", "estimator=EKF,layout=A8"]) == 0
+    assert json.loads(capsys.readouterr().out)["leaderboard"] == str(out / "leaderboards" / "tiny.md")
+    assert (out / "leaderboards" / "tiny.md").exists() and not (tmp_path / "leaderboards").exists()
+
+
 def test_a_packed_run_unpacks_into_the_same_board(tmp_path, capsys):
     """runs/SUITE, the form a repository keeps of a board run across sessions: the cells byte for
     byte, the scores and sums in float32; unpacked, the runner's own files and the same board."""
