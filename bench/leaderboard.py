@@ -592,14 +592,18 @@ def cost_table(df: pd.DataFrame) -> str | None:
 
 
 def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),
-           rebuilt_by: str | None = None, evidence=None, detail: str | None = None) -> str:
+           rebuilt_by: str | None = None, evidence=None, detail: str | None = None, missing=None) -> str:
     """The leaderboard markdown; ``command`` reproduces the results, ``rebuilt_by`` (if any) rebuilt this file.
+    ``missing``: the suite's cells the results lack (``report.missing_cells``); a board with some
+    says so first, and which.
 
     The verdict first (with ``evidence``: :func:`verdict`, at most 40 lines), then its figures, the
     ℓ2,rel tables with intervals and ties, the real grid's phases; the rest is on the detail page
     ``detail`` (:func:`render_detail`), which this board links."""
     df = normalise(df)
     parts = [f"# Leaderboard: {suite_name}", ""]
+    if missing is not None and len(missing):
+        parts += partial_note(missing, suite_name) + [""]
     if evidence is not None:
         parts += ["## Verdict", ""] + verdict(df, evidence) + [""]
     else:
@@ -632,6 +636,39 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
         parts += [f"Detail: [{detail}]({detail}): ℓ2,rel of Δx, per variable class, the searches' choices, "
                   "observability, failures, latency and fit time, and the other figures.", ""]
     return "\n".join(parts + _footer(df, command, rebuilt_by))
+
+
+def _layout_runs(layouts) -> str:
+    """Layouts in order, each run of consecutive numbered ones as a range: "A1–A3, A5, B2"."""
+    out, run = [], []
+    for lay in _layout_order(layouts):
+        numbered = lay[:1] in "AB" and lay[1:].isdigit()
+        if run and numbered and lay[0] == run[-1][0] and int(lay[1:]) == int(run[-1][1:]) + 1:
+            run.append(lay)
+            continue
+        if run:
+            out.append(run[0] if len(run) == 1 else f"{run[0]}–{run[-1]}")
+        run = [lay] if numbered else []
+        if not numbered:
+            out.append(lay)
+    if run:
+        out.append(run[0] if len(run) == 1 else f"{run[0]}–{run[-1]}")
+    return ", ".join(out)
+
+
+def partial_note(missing: pd.DataFrame, suite_name: str, max_rows: int = 12) -> list[str]:
+    """Lines that say a board is partial: how many of the suite's cells it lacks, and which (one
+    line per estimator, world and seed, with its layouts), at most ``max_rows`` of them."""
+    n = int(missing["n_cells"].iloc[0])
+    lines = [f"**A partial board: {n - len(missing)} of the suite's {n} cells.** Its tables show only what is "
+             f"there, and a verdict is only as complete as its column. Missing "
+             f"(`dsebench run {suite_name} --out DIR --plan` says what they cost):", ""]
+    groups = list(missing.groupby(["estimator", "world", "seed"], sort=False))
+    for (est, world, seed), part in groups[:max_rows]:
+        lines.append(f"- {est}, {world}, seed {seed}: {_layout_runs(part['layout'])}")
+    if len(groups) > max_rows:
+        lines.append(f"- and {len(groups) - max_rows} more groups ({len(missing)} cells in all)")
+    return lines
 
 
 def render_detail(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (),

@@ -31,7 +31,7 @@ from . import runner
 from .suite import Suite
 
 
-def _world(cell) -> str:
+def world_label(cell) -> str:
     """The world a cell is scored in, as ``--only`` names it: ``m0.05 breakers``, ``andes oracle``."""
     if cell.simulator != "dsebench":
         return f"{cell.simulator} {cell.events}"
@@ -55,7 +55,7 @@ def plan(suite: Suite, out_dir, only: str | None = None) -> pd.DataFrame:
         key = c.key(h, runner.cell_code_version(c, case), suite.evaluation)
         path = cells_dir / f"{key}.json"
         done = json.loads(path.read_text()) if path.exists() else None
-        rows.append({"estimator": c.estimator.label, "layout": c.layout, "seed": c.seed, "world": _world(c),
+        rows.append({"estimator": c.estimator.label, "layout": c.layout, "seed": c.seed, "world": world_label(c),
                      "fit_point": c.fit_key(h, ""), "key": key, "done": done is not None,
                      "status": done.get("status") if done else None,
                      "estimate_s": _num(done, "estimate_s"), "fit_s": _num(done, "fit_s")})

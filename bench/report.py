@@ -13,7 +13,7 @@ from dsebench.grid_models.errors import DsebenchError
 from . import plots
 from .compare import read_results
 from .evidence import gather
-from .leaderboard import render, render_detail
+from .leaderboard import normalise, render, render_detail
 from .runner import FLOOR_NAME, SIM_GAP_NAME, read_curves
 
 #: where boards go by default: leaderboards/ of the working folder, as results/ is (from the
@@ -96,7 +96,8 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
             made.append(path.name)
     md, detail = out / f"{suite_name}.md", out / f"{suite_name}-detail.md"
     command, rebuilt_by = portable_command(command), rebuilt_by and portable_command(rebuilt_by)
-    text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by, evidence=evidence, detail=detail.name)
+    text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by, evidence=evidence, detail=detail.name,
+                  missing=missing_cells(df, suite_name))
     atomic_write(detail, lambda p: Path(p).write_text(render_detail(df, suite_name, command, made, rebuilt_by,
                                                                     board=md.name)))
     atomic_write(md, lambda p: Path(p).write_text(text))
@@ -126,6 +127,39 @@ def _one_reference_per_point(df: pd.DataFrame) -> pd.DataFrame:
     agree = np.isclose(spread, 0.0, rtol=0, atol=1e-12)
     dup = part.duplicated(cols, keep="first") & agree
     return df.drop(index=part.index[dup]).reset_index(drop=True)
+
+
+#: what names a cell of a suite in its results (``Cell.identity``, less what every cell of a suite shares)
+CELL_IDENTITY = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed"]
+
+
+def _identity(values) -> tuple:
+    return tuple(round(float(v), 9) if isinstance(v, (float, np.floating)) else v for v in values)
+
+
+def missing_cells(df: pd.DataFrame, suite_name: str) -> pd.DataFrame | None:
+    """The shipped suite's cells that ``df`` does not hold (a board of a run not yet finished, e.g.
+    one run in pieces across sessions): one row per cell with ``CELL_IDENTITY`` and ``world`` (as
+    ``--only`` and ``--plan`` name it), empty when every cell is there; None for a suite that is
+    not shipped (a user's file: its cells are not known here). Compared by what the cells are, not
+    by their keys, so a board rebuilt where the dataset is not cached still says it."""
+    from .plan import world_label
+    from .suite import load_suite, shipped_suites
+
+    if suite_name not in shipped_suites() or not set(CELL_IDENTITY) <= set(df.columns):
+        return None
+    try:
+        cells = load_suite(suite_name).cells()
+    except DsebenchError:
+        return None
+    df = normalise(df)
+    have = {_identity(r) for r in df[CELL_IDENTITY].itertuples(index=False)}
+    rows = []
+    for c in cells:
+        ident = c.identity()
+        if _identity(ident[k] for k in CELL_IDENTITY) not in have:
+            rows.append({**{k: ident[k] for k in CELL_IDENTITY}, "world": world_label(c)})
+    return pd.DataFrame(rows, columns=[*CELL_IDENTITY, "world"]).assign(n_cells=len(cells))
 
 
 def _in_suite_order(df: pd.DataFrame, suite_name: str) -> pd.DataFrame:

@@ -601,3 +601,24 @@ def test_the_realistic_suite_runs_three_seeds_of_the_learned_rows_at_a1_a5_a8_on
         assert all(seeds[(label, lay)] == ({0, 1, 2} if lay in ("A1", "A5", "A8") else {0})
                    for lay in suite.sweep["layout"])
     assert all(seeds[("EKF", lay)] == {0} for lay in suite.sweep["layout"])
+
+
+def test_a_board_of_a_partial_run_says_which_cells_it_lacks():
+    """A board rebuilt from a run not yet finished (a long board run in pieces) opens by saying so,
+    and names the missing cells by estimator, world, seed and layouts; a complete one says nothing."""
+    from dsebench.bench.leaderboard import _layout_runs, partial_note
+    from dsebench.bench.report import missing_cells
+
+    assert _layout_runs(["A3", "A1", "A2", "A5", "B4+B5"]) == "A1–A3, A5, B4+B5"
+    cells = load_suite("smoke").cells()
+    df = pd.DataFrame([c.identity() for c in cells])
+    assert missing_cells(df, "smoke").empty
+    assert missing_cells(df, "not-a-shipped-suite") is None  # a user's suite file: its cells are not known here
+    gone = [c for c in cells if c.estimator.label == cells[0].estimator.label and c.layout in ("A5", "A8")]
+    assert gone
+    keep = df[[c not in gone for c in cells]]
+    missing = missing_cells(keep, "smoke")
+    assert len(missing) == len(gone) and set(missing["layout"]) == {"A5", "A8"}
+    note = "\n".join(partial_note(missing, "smoke"))
+    assert f"{len(cells) - len(gone)} of the suite's {len(cells)} cells" in note
+    assert f"- {cells[0].estimator.label}, " in note and ": A5, A8" in note
