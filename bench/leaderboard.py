@@ -640,20 +640,17 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
 
 def _layout_runs(layouts) -> str:
     """Layouts in order, each run of consecutive numbered ones as a range: "A1–A3, A5, B2"."""
-    out, run = [], []
+    def follows(prev: str, lay: str) -> bool:  # B3 after B2; never a union of clusters
+        return (prev[:1] == lay[:1] and prev[:1] in ("A", "B") and prev[1:].isdigit() and lay[1:].isdigit()
+                and int(lay[1:]) == int(prev[1:]) + 1)
+
+    runs: list[list[str]] = []
     for lay in _layout_order(layouts):
-        numbered = lay[:1] in "AB" and lay[1:].isdigit()
-        if run and numbered and lay[0] == run[-1][0] and int(lay[1:]) == int(run[-1][1:]) + 1:
-            run.append(lay)
-            continue
-        if run:
-            out.append(run[0] if len(run) == 1 else f"{run[0]}–{run[-1]}")
-        run = [lay] if numbered else []
-        if not numbered:
-            out.append(lay)
-    if run:
-        out.append(run[0] if len(run) == 1 else f"{run[0]}–{run[-1]}")
-    return ", ".join(out)
+        if runs and follows(runs[-1][-1], lay):
+            runs[-1].append(lay)
+        else:
+            runs.append([lay])
+    return ", ".join(r[0] if len(r) == 1 else f"{r[0]}–{r[-1]}" for r in runs)
 
 
 def partial_note(missing: pd.DataFrame, suite_name: str, max_rows: int = 12) -> list[str]:

@@ -105,9 +105,10 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
 
 
 REFERENCE_NAMES = (FLOOR_NAME, SIM_GAP_NAME)  # rows that are references, not estimators
+#: what names a cell of a suite in its results (``Cell.identity``, less what every cell of a suite shares)
+CELL_IDENTITY = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed"]
 #: what makes two rows one: a reference row written again under another key is the same row
-SWEEP_POINT = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed",
-          "dataset_hash"]
+SWEEP_POINT = [*CELL_IDENTITY, "dataset_hash"]
 
 
 def _one_reference_per_point(df: pd.DataFrame) -> pd.DataFrame:
@@ -127,10 +128,6 @@ def _one_reference_per_point(df: pd.DataFrame) -> pd.DataFrame:
     agree = np.isclose(spread, 0.0, rtol=0, atol=1e-12)
     dup = part.duplicated(cols, keep="first") & agree
     return df.drop(index=part.index[dup]).reset_index(drop=True)
-
-
-#: what names a cell of a suite in its results (``Cell.identity``, less what every cell of a suite shares)
-CELL_IDENTITY = ["estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed"]
 
 
 def _identity(values) -> tuple:
