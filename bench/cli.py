@@ -639,6 +639,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     args.command_line = _command_line(sys.argv[1:] if argv is None else argv)
+    from dsebench import numerics
+
+    if (bad := numerics.check_mode()) is not None:
+        print(f"dsebench: error: {bad}", file=sys.stderr)
+        return 2
     try:
         return args.func(args)
     except DsebenchError as exc:

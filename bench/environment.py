@@ -18,6 +18,8 @@ import subprocess
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
+from dsebench import numerics
+
 PACKAGES = ("dsebench", "numpy", "scipy", "pandas", "torch", "filterpy", "tabulate")
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,8 +46,8 @@ def _module_file(name: str) -> Path | None:
         base = ROOT / "dsebench"
     elif parts[1] in _PACKAGE_DIRS:
         base = ROOT.joinpath(_PACKAGE_DIRS[parts[1]], *parts[2:])
-    else:
-        return None
+    else:  # a module of the top package itself (dsebench/numerics.py)
+        base = ROOT.joinpath("dsebench", *parts[1:])
     for f in (base.with_suffix(".py"), base / "__init__.py"):
         if f.is_file():
             return f
@@ -172,6 +174,15 @@ def _model_kernel() -> str:
         return "invalid"
 
 
+def _torch_capability() -> str:
+    try:
+        import torch
+
+        return str(torch.backends.cpu.get_cpu_capability())
+    except Exception:  # torch missing, or older than get_cpu_capability
+        return "unknown"
+
+
 @functools.lru_cache(maxsize=1)
 def environment() -> dict:
     versions = {}
@@ -200,6 +211,9 @@ def environment() -> dict:
             "cpu_count": os.cpu_count(), "torch_threads": threads, "gpu": gpu or "none",
             # the grid model's arithmetic (grid_models/kernel.py): its two forms agree to rounding only
             "model_kernel": _model_kernel(),
+            # the float64 code path numpy and OpenBLAS took (dsebench/numerics.py) and the SIMD torch
+            # dispatches to: the name in "cpu" does not say whether this EPYC has AVX-512
+            **numerics.describe(), "torch_cpu_capability": _torch_capability(),
             **{f"version_{k}": v for k, v in versions.items()}}
 
 

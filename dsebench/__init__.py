@@ -11,6 +11,11 @@ in the project's top-level folders and mapped in ``pyproject.toml``:
 
 from importlib.metadata import PackageNotFoundError, version
 
+from dsebench import numerics as _numerics
+
+# before anything imports numpy: one float64 code path on every AVX2 CPU (dsebench/numerics.py)
+_numerics.pin()
+
 try:
     __version__ = version("dsebench")
 except PackageNotFoundError:  # a source tree that was never installed

@@ -35,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dsebench import numerics
+
 from .dynamics import Fault, GridModel
 from .errors import DsebenchError
 from .io.loader import load_case, resolve_case
@@ -107,8 +109,10 @@ def case_fingerprint(case: str) -> str:
 
 
 def spec_key(spec: DatasetSpec) -> str:
+    # the float64 code path too (dsebench/numerics.py): an AVX-512 path computes other last bits, so a
+    # process that took it (numpy imported before dsebench, DSEBENCH_NUMERICS=native) builds its own entry
     payload = json.dumps({"spec": asdict(spec), "case": case_fingerprint(spec.case),
-                          "generator": GENERATOR_VERSION}, sort_keys=True)
+                          "generator": GENERATOR_VERSION, "numerics": numerics.label()}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()
 
 
@@ -349,6 +353,7 @@ def _write_dataset(out: Path, spec, key, X, t, variables, scen, configs, *, n_ca
         "content_hash": content,
         "spec": asdict(spec),
         "case_sha256": case_fingerprint(spec.case),
+        **numerics.describe(),
         "shape": {"X": list(X.shape), "t": list(t.shape)},
         "dtype": "float32",
         "axes": ["scenario", "time", "variable"],
