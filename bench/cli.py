@@ -353,7 +353,8 @@ def _plan(suite, out, args) -> int:
     if args.json:
         table = plan.summary(cells)
         _print_json({"suite": suite.name, "results": str(out), "cells": len(cells),
-                     "done": int(cells["done"].sum()),
+                     "done": int(cells["done"].sum()), "dataset_hash": cells.attrs["dataset_hash"],
+                     "other_datasets": cells.attrs["other_datasets"],
                      "estimators": [{k: (None if isinstance(v, float) and v != v else v) for k, v in r.items()}
                                     for r in table.to_dict("records")]})
     else:

@@ -118,6 +118,24 @@ def precision_phrase(df) -> str:
     return "; ".join(f"{prec}: {', '.join(_est_order(part))}" for prec, part in cells.groupby("train_precision"))
 
 
+def machine_phrase(df) -> str:
+    """The float64 code path (numpy's SIMD target, OpenBLAS's core: ``dsebench/numerics.py``) and
+    torch's CPU capability the cells ran on, per group where they differ ("numpy X86_V3, openblas
+    Haswell; torch AVX2"): the CPU's name alone does not say whether it had AVX-512. Cells that
+    predate the record say "not recorded"."""
+    cells = _no_floors(df)
+    if cells.empty:
+        return ""
+    num = cells["env_numerics"] if "env_numerics" in cells.columns else pd.Series("not recorded", index=cells.index)
+    cap = (cells["env_torch_cpu_capability"] if "env_torch_cpu_capability" in cells.columns
+           else pd.Series("not recorded", index=cells.index))
+    what = (num.fillna("not recorded").astype(str) + "; torch " + cap.fillna("not recorded").astype(str))
+    groups = list(dict.fromkeys(what))
+    if len(groups) == 1:
+        return groups[0]
+    return " | ".join(f"{g}: {', '.join(_est_order(cells[what == g]))}" for g in groups)
+
+
 def row_kind(r) -> str:
     """"floor", "gap" (the sim-to-sim gap), "baseline", "reference" (a filter that knows the grid
     model in the world where the grid is the model and the events are told: it knows everything but
@@ -753,6 +771,7 @@ def _footer(df, command, rebuilt_by) -> list[str]:
             f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
             f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
             f", filterpy {env.get('version_filterpy', '?')}, model kernel {env.get('model_kernel', 'numpy')}."
+            + (f" Code paths: {machine_phrase(df)}." if machine_phrase(df) else "")
             + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
             f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"
                                          if rebuilt_by else ""), ""]

@@ -60,10 +60,33 @@ def plan(suite: Suite, out_dir, only: str | None = None) -> pd.DataFrame:
                      "status": done.get("status") if done else None,
                      "estimate_s": _num(done, "estimate_s"), "fit_s": _num(done, "fit_s")})
     df = pd.DataFrame(rows)
+    df.attrs["dataset_hash"] = h
+    df.attrs["other_datasets"] = other_datasets(cells_dir, h)
     # a fit point's fit is spent once, whichever of its worlds' cells are done
     first = df["done"] & ~df[df["done"]].duplicated(["estimator", "fit_point"]).reindex(df.index, fill_value=True)
     df["fit_s_spent"] = np.where(first, df["fit_s"].fillna(0.0), 0.0)
     return _estimate(df)
+
+
+def other_datasets(cells_dir, dataset_hash: str) -> list[dict]:
+    """The cells in ``cells_dir`` computed on another dataset than ``dataset_hash``, per dataset:
+    its hash, how many cells, the CPUs and float64 code paths (``env_numerics``) they ran on. A run
+    here reuses none of them: most often the dataset was built on another machine kind, whose numpy
+    or OpenBLAS took other code paths (``dsebench/numerics.py``)."""
+    groups: dict[str, dict] = {}
+    for f in sorted(Path(cells_dir).glob("*.json")) if Path(cells_dir).is_dir() else []:
+        try:
+            row = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        other = row.get("dataset_hash")
+        if not other or other == dataset_hash:
+            continue
+        g = groups.setdefault(other, {"dataset_hash": other, "cells": 0, "cpus": set(), "numerics": set()})
+        g["cells"] += 1
+        g["cpus"].add(str(row.get("env_cpu", "?")))
+        g["numerics"].add(str(row.get("env_numerics", "not recorded")))
+    return [{**g, "cpus": sorted(g["cpus"]), "numerics": sorted(g["numerics"])} for g in groups.values()]
 
 
 def _num(row, name) -> float:
@@ -117,8 +140,9 @@ def render(df: pd.DataFrame, suite_name: str, out_dir) -> str:
     s = summary(df)
     left = s["CPU h left"]
     known = left.dropna().sum()
-    table = lambda t: tabulate(t, headers="keys", tablefmt="github", showindex=False, floatfmt=".2f",  # noqa: E731
-                               missingval="?")
+    # tabulate's missingval stands for None only: a NaN (no unit cost) is made None to print as "?"
+    table = lambda t: tabulate(t.astype(object).where(t.notna(), None), headers="keys",  # noqa: E731
+                               tablefmt="github", showindex=False, floatfmt=".2f", missingval="?")
     lines = [f"{suite_name} in {out_dir}: {int(df['done'].sum())} of {len(df)} cells done",
              table(s), "By world (each fit counted once: in the first of its worlds, in the suite's order, that is "
              "done, else in the first that is left):",
@@ -127,6 +151,14 @@ def render(df: pd.DataFrame, suite_name: str, out_dir) -> str:
                                                "time)" if left.isna().any() else "")
              + f"; about {known / 2:.1f} h on 2 cores with -j 2. Unit costs are the done cells' medians "
                "(`dsebench.bench.plan`); the simulation of worlds not yet built is not counted."]
+    for g in df.attrs.get("other_datasets", []):
+        from dsebench import numerics
+
+        lines.append(f"Not reused: {g['cells']} cell{'s' if g['cells'] != 1 else ''} in {out_dir} were computed on another dataset (content hash "
+                     f"{g['dataset_hash'][:12]}…, on {', '.join(g['cpus'])}; numerics {', '.join(g['numerics'])}) "
+                     f"than this machine builds ({df.attrs['dataset_hash'][:12]}…; numerics {numerics.label()}). "
+                     "Continue them on a machine that builds their dataset (docs/suites.md, \"The same bytes on "
+                     "every machine kind\").")
     return "\n\n".join(lines)
 
 

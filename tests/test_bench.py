@@ -411,6 +411,18 @@ def test_plan_says_what_is_done_and_prices_the_rest_from_the_done_cells(tmp_path
     assert main(["run", str(suite_path), "--plan", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     assert "3 of 8 cells done" in text and "| m0.05 breakers" not in text and "| m0.05 oracle" in text
+    # a cell left with no unit cost (its estimator has no done cell) is "?", not a printed nan
+    unpriced = cells.copy()
+    unpriced.loc[~unpriced["done"], "estimate_s_left"] = np.nan
+    shown = plan.render(unpriced, "tiny", out)
+    assert "| ?" in shown and "nan" not in shown and "marked ?" in shown
+    # cells of another dataset (built on a machine whose numpy or OpenBLAS took other code paths) are
+    # named, not silently ignored
+    alien = json.loads(sorted((out / "cells").glob("*.json"))[0].read_text())
+    (out / "cells" / "alien.json").write_text(json.dumps({**alien, "dataset_hash": "f" * 64}))
+    shown = plan.render(plan.plan(load_suite(str(suite_path)), out), "tiny", out)
+    assert "Not reused: 1 cell in" in shown and "ffffffffffff" in shown
+    (out / "cells" / "alien.json").unlink()
     # a cell done with other code is left: the plan keys cells as the run does
     monkeypatch.setattr(runner, "cell_code_version", lambda cell, case: "other code")
     assert not plan.plan(load_suite(str(suite_path)), out)["done"].any()

@@ -92,3 +92,21 @@ def test_every_cell_says_what_code_path_it_ran():
     assert env["numerics_mode"] in numerics.MODES
     assert env["torch_cpu_capability"]
     assert Path(numerics.__file__).name == "numerics.py"
+
+
+def test_a_board_names_the_code_paths_its_cells_ran():
+    """One phrase where every cell ran the same path; per estimator where pieces of a board ran on
+    two machine kinds; "not recorded" for cells older than the record."""
+    import pandas as pd
+
+    from dsebench.bench.leaderboard import machine_phrase
+
+    same = pd.DataFrame({"estimator": ["EKF", "SHRED"], "estimator_name": ["ekf", "shred"],
+                         "env_numerics": ["numpy X86_V3, openblas Haswell"] * 2,
+                         "env_torch_cpu_capability": ["AVX2"] * 2})
+    assert machine_phrase(same) == "numpy X86_V3, openblas Haswell; torch AVX2"
+    mixed = same.assign(env_torch_cpu_capability=["AVX2", "AVX512"])
+    assert machine_phrase(mixed) == ("numpy X86_V3, openblas Haswell; torch AVX2: EKF | "
+                                     "numpy X86_V3, openblas Haswell; torch AVX512: SHRED")
+    old = same.drop(columns=["env_numerics", "env_torch_cpu_capability"])
+    assert machine_phrase(old) == "not recorded; torch not recorded"
