@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dsebench import numerics
 from dsebench.grid_models.errors import DsebenchError
 
 from . import runner
@@ -152,8 +153,6 @@ def render(df: pd.DataFrame, suite_name: str, out_dir) -> str:
              + f"; about {known / 2:.1f} h on 2 cores with -j 2. Unit costs are the done cells' medians "
                "(`dsebench.bench.plan`); the simulation of worlds not yet built is not counted."]
     for g in df.attrs.get("other_datasets", []):
-        from dsebench import numerics
-
         lines.append(f"Not reused: {g['cells']} cell{'s' if g['cells'] != 1 else ''} in {out_dir} were computed on another dataset (content hash "
                      f"{g['dataset_hash'][:12]}…, on {', '.join(g['cpus'])}; numerics {', '.join(g['numerics'])}) "
                      f"than this machine builds ({df.attrs['dataset_hash'][:12]}…; numerics {numerics.label()}). "
