@@ -7,8 +7,12 @@ cell's per-scenario sums, written by the runner) by :func:`gather`, and read by 
 - in every table column (a world, a sweep point, a layout), every deployable estimator is
   compared, paired by scenario, with ``linear`` and with the column's best row
   (:func:`dsebench.bench.stats.compare`), and the p-values of a table are Holm-corrected together;
-- the best row is a *winner* only where it beats the runner-up at the corrected 5 % level; else
-  it and every row it does not beat are a *tie*.
+- the best row is a *winner* only where it beats the runner-up at the corrected 5 % level, in the
+  direction of the pooled means (the runner-up is worse in most scenarios); else it and every row
+  it does not beat are a *tie*;
+- a row that is significantly *better* per scenario than the row with the lowest pooled mean is
+  *reversed*: the pooled mean and the paired test disagree, which happens where a few scenarios'
+  large errors decide the pool (docs/metrics.md, "When the pool and the pairs disagree").
 
 Statistics and their sources: docs/metrics.md, "Uncertainty".
 """
@@ -38,6 +42,7 @@ class Column:
     versus_best: dict = field(default_factory=dict)  # estimator -> compare() dict, with "p_holm"
     versus_linear: dict = field(default_factory=dict)
     n: int = 0  # paired scenarios
+    reversed: list = field(default_factory=list)  # rows better than the pooled best per scenario, significantly
 
     @property
     def tested(self) -> bool:
@@ -61,6 +66,25 @@ class Evidence:
 
     def interval(self, key):
         return self.intervals.get(key)
+
+
+def settle(col: Column, alpha: float = ALPHA) -> Column:
+    """Set ``col.tied`` and ``col.reversed`` from its Holm-corrected comparisons with the best row.
+
+    The best row (lowest pooled mean) beats a row only if their paired test is significant and the
+    row's median per-scenario error ratio to the best exceeds 1: a significant difference the other
+    way round (the row lower in most scenarios, the pool dominated by a few) is no win for the best.
+    Such a row is tied with the best and listed in ``reversed``."""
+    vb = col.versus_best
+    if col.runner_up is not None and col.runner_up in vb:
+        col.p_runner_up = vb[col.runner_up]["p_holm"]
+        beaten = {e for e, c in vb.items() if c["p_holm"] < alpha and c["ratio"] > 1.0}
+        col.reversed = sorted((e for e, c in vb.items() if c["p_holm"] < alpha and c["ratio"] < 1.0),
+                              key=col.means.get)
+        col.tied = sorted({col.best} | (set(vb) - beaten), key=col.means.get)
+    elif col.runner_up is not None:  # too few scenarios to tell: every row is tied with the best
+        col.tied = sorted(col.means, key=col.means.get)
+    return col
 
 
 def _errors(scores: pd.DataFrame, keys) -> pd.Series:
@@ -150,14 +174,7 @@ def gather(df: pd.DataFrame, results_dir, *, n_resamples: int = 2000, seed: int 
         for slot, p in zip(slots, stats.holm(raw_p)):  # one family per table
             slot["p_holm"] = float(p)
         for (t, lay), col in pending.items():
-            vb = col.versus_best
-            if col.runner_up is not None and col.runner_up in vb:
-                col.p_runner_up = vb[col.runner_up]["p_holm"]
-                col.tied = [col.best] + [e for e, c in vb.items() if not c["p_holm"] < ALPHA]
-                col.tied = sorted(set(col.tied), key=col.means.get)
-            elif col.runner_up is not None:  # too few scenarios to tell: every row is tied with the best
-                col.tied = sorted(col.means, key=col.means.get)
-            columns[(t, lay)] = col
+            columns[(t, lay)] = settle(col)
         ns = [c.n for (t, _), c in pending.items() if c.n]
         n_by_title[title] = min(ns) if ns else 0
     return Evidence(intervals, columns, n_resamples, n_by_title)

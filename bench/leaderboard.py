@@ -245,6 +245,10 @@ def _ties_and_power(evidence, title, layouts) -> str:
     lines = []
     if ties:
         lines.append("Tied (the best row does not beat these at the Holm-corrected 5 % level): " + "; ".join(ties) + ".")
+    split = [f"{lay}: {_reversal(c, e)}" for lay, c in cols for e in c.reversed]
+    if split:
+        lines.append(f"{REVERSED_MARK} The pooled mean and the paired test disagree (a few scenarios decide the pool; "
+                     "docs/metrics.md): " + "; ".join(split) + ".")
     if untested:
         lines.append(f"Not tested (fewer than 5 paired scenarios): {', '.join(untested)}; no row is called best there.")
     if cols and not ties and not untested:
@@ -256,6 +260,17 @@ def _ties_and_power(evidence, title, layouts) -> str:
                      "difference at 5 %." if need else f"Resolving power: {n} paired test scenarios are too few "
                      "for any difference at 5 %.")
     return "\n".join(lines)
+
+
+REVERSED_MARK = "†"
+
+
+def _reversal(col, row) -> str:
+    """One reversed comparison in words: ``row`` lower than the pooled best in most scenarios."""
+    c = col.versus_best[row]
+    return (f"{row} is lower than {col.best} in {c['wins']} of {c['n']} scenarios (median ratio "
+            f"{_num(c['ratio'])}, p = {_p(c['p_holm'])}), {col.best} lower pooled ({_num(col.means[col.best])} "
+            f"against {_num(col.means[row])})")
 
 
 def _wins_needed(n):
@@ -272,6 +287,7 @@ def verdict(df: pd.DataFrame, evidence) -> list[str]:
     points = sorted(_points(ok), key=lambda kv: (not _is_real(dict(zip(AXES, kv[0]))),))
     layouts = _layout_order(ok["layout"])
     rows, legend = [], []
+    any_reversed = False
     for i, (point, part) in enumerate(points, 1):
         title = point_title(dict(zip(AXES, point)))
         legend.append(f"W{i}: {title}")
@@ -288,16 +304,26 @@ def verdict(df: pd.DataFrame, evidence) -> list[str]:
             if col.runner_up is not None and not col.tested:
                 best_row.append(f"{col.best} {value} (lowest; n too small to test)")
             else:
-                name = col.best if col.wins or col.runner_up is None else " ≈ ".join(col.tied)
+                name = col.best if col.wins or col.runner_up is None else " ≈ ".join(
+                    e + (REVERSED_MARK if e in col.reversed else "") for e in col.tied)
                 best_row.append(f"**{name}** {value}" if col.wins else f"{name} {value}")
+                any_reversed = any_reversed or bool(col.reversed)
             p = col.p_runner_up
+            lower = ""
+            if col.runner_up in col.reversed:
+                c = col.versus_best[col.runner_up]
+                lower = f", lower in {c['wins']} of {c['n']}"
             second_row.append(("–" if col.runner_up is None else
-                               f"{col.runner_up} {_num(col.means[col.runner_up])}, p = {_p(p)}" if col.tested else
-                               f"{col.runner_up} {_num(col.means[col.runner_up])}, not tested"))
+                               f"{col.runner_up} {_num(col.means[col.runner_up])}, p = {_p(p)}{lower}" if col.tested
+                               else f"{col.runner_up} {_num(col.means[col.runner_up])}, not tested"))
         rows += [best_row, second_row]
     head = ["Best deployable estimator per world (W) and layout: mean ℓ2,rel [%] with its 95 % bootstrap interval "
             "over the test scenarios; **bold** where it beats the runner-up (paired Wilcoxon, Holm-corrected "
             "p < 0.05), A ≈ B where they tie. p: the runner-up against the best.", ""]
+    if any_reversed:
+        legend.append(f"{REVERSED_MARK}: lower than the first-named row in most scenarios, significantly (paired "
+                      "Wilcoxon, Holm-corrected), though its pooled mean is higher: a few scenarios' large errors "
+                      "decide the pool there (the per-layout tables list them; docs/metrics.md).")
     return head + tabulate(rows, headers=["world"] + layouts, tablefmt="github", disable_numparse=True).splitlines() \
         + [""] + legend
 

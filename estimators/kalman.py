@@ -119,6 +119,29 @@ def _chi2_point(q: float, dof: int) -> float:
     return float(chi2.ppf(q, dof))
 
 
+TWO_PI = 2.0 * np.pi
+
+
+def _turns_off_anchor(anchor, theta, delta):
+    """Whole turns (integers, as floats) that put each reported angle back on its branch.
+
+    An angle is defined modulo one turn; the dataset reports continuous ones (the simulator keeps
+    each bus angle nearest its lag state, and integrates the rotor angles). An estimate that swings
+    wrongly through a fault can end a turn off: an unmeasured bus's angle, followed frame by frame,
+    went round the other way, or an estimated rotor slipped a pole. Physically nothing is wrong
+    afterwards, but the reported angle is 360 degrees off for the rest of the record, and in the
+    pooled metric one such angle in one scenario outweighs the rest of a cell's error
+    (docs/kalman.md, "Angles a turn off"). The branch is set against the system's rotation since
+    the first frame: the median over machines of delta - delta_0, robust to a minority that
+    slipped. ``anchor``: (theta_0, delta_0) of the first frame (rad); ``theta`` (n_bus,), ``delta``
+    (n_gen,) now (rad). Returns (turns_bus, turns_gen): for each angle the k that puts
+    angle + 2 pi k within half a turn of its anchor plus the rotation; all 0 in a trajectory whose
+    angles stay within half a turn of the system's, as every stable one does."""
+    theta0, delta0 = anchor
+    rotation = float(np.median(delta - delta0))
+    return np.round((theta0 + rotation - theta) / TWO_PI), np.round((delta0 + rotation - delta) / TWO_PI)
+
+
 class _KalmanBase(Estimator):
     """Common parts of the EKF and the UKF (hyperparameters: see the subclasses)."""
 
@@ -424,6 +447,18 @@ class _KalmanBase(Estimator):
         prev = st["theta_out"]
         theta = ang if prev is None else prev + np.angle(np.exp(1j * (ang - prev)))
         theta[proc.cols] = (y[proc.nx:] + np.angle(v[proc.cols] * np.exp(-1j * y[proc.nx:])))
+        delta = x[m.sl["delta"]]
+        if prev is None:
+            st["angle_anchor"] = (theta.copy(), delta.copy())
+        turns_bus, turns_gen = _turns_off_anchor(st["angle_anchor"], theta, delta)
+        turns_bus[proc.cols] = 0.0  # a PMU bus's angle is its lag state's branch, as the simulator's
+        if turns_bus.any():  # an unmeasured bus's angle went round the other way: put it back
+            theta = theta + TWO_PI * turns_bus
+            if st["zf"] is not None:  # and its output lag with it, or f would read the turn
+                st["zf"] = st["zf"] + TWO_PI * turns_bus
+        if turns_gen.any():  # an estimated pole slip: report the rotor angle on the system's branch
+            x = x.copy()
+            x[m.sl["delta"]] += TWO_PI * turns_gen
         st["theta_out"] = theta
         # frequency: at PMU buses from the filter's own lag states; elsewhere an output lag of the
         # estimated angle with the same time constant (exact exponential discretisation)

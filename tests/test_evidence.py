@@ -6,7 +6,7 @@ import pytest
 from scipy import stats as sps
 
 from dsebench.bench import stats
-from dsebench.bench.evidence import Column, Evidence
+from dsebench.bench.evidence import Column, Evidence, settle
 from dsebench.bench.leaderboard import metric_table, verdict
 from dsebench.bench.metrics import (PHASES, check_phase, phase_frames, phase_masks, pooled, scenario_sums,
                                     scenario_table, summary)
@@ -158,6 +158,26 @@ def test_a_board_with_a_tie_names_the_tie_and_bolds_no_winner():
     (_, table), = metric_table(df, "l2rel", ev)
     assert "**1.345 [1.200, 1.500]**" in table and "≈" not in table
     assert any("**Linear** 1.345" in ln for ln in verdict(df, ev))
+
+
+def test_a_row_better_in_most_scenarios_is_no_loser_to_the_pooled_best():
+    """Linear's pooled mean is lower, but SDN is lower in 17 of 20 scenarios, significantly: the pool
+    is decided by a few scenarios. Linear must not be bolded as beating SDN; the board says why."""
+    df, ev = _board(tied=False)
+    (col,) = ev.columns.values()
+    col.versus_best["SDN"].update(wins=17, losses=3, ratio=0.8)
+    settle(col)
+    assert col.tied == ["Linear", "SDN"] and col.reversed == ["SDN"] and not col.wins
+    (_, table), = metric_table(df, "l2rel", ev)
+    assert "**" not in table.split("\n\n")[0]
+    assert "SDN is lower than Linear in 17 of 20 scenarios (median ratio 0.800, p = 1e-04)" in table
+    lines = verdict(df, ev)
+    assert any("Linear ≈ SDN† 1.345" in ln for ln in lines)
+    assert any("SDN 1.418, p = 1e-04, lower in 17 of 20" in ln for ln in lines)
+    assert any(ln.startswith("†: lower than the first-named row") for ln in lines)
+    # the same significance in the pooled direction is a win
+    col.versus_best["SDN"].update(wins=3, losses=17, ratio=1.25)
+    assert settle(col).tied == ["Linear"] and col.reversed == [] and col.wins
 
 
 def test_a_phase_scores_only_the_variables_it_can_resolve():

@@ -8,6 +8,7 @@ from dsebench.bench.metrics import summary
 from dsebench.estimators.base import Problem
 from dsebench.estimators.events import EventInfo
 from dsebench.estimators.grid_process import GridProcess
+from dsebench.estimators.dae import DAE
 from dsebench.estimators.kalman import EKF, UKF
 from dsebench.estimators.kalman_core import BatchUKF, ekf_predict, ekf_update, guarded_sqrt, make_ekf, make_points
 from dsebench.estimators.observability import analyse
@@ -273,3 +274,27 @@ def test_observability_names_what_is_unobservable_and_agrees_with_the_trackers(a
     one = analyse(GridModel(ieee), resolve_layout("A8", ieee))
     assert one["verdict"] == "unobservable" and one["n_unobservable_outputs"] > 0 and one["n_dead"] == 0
     assert analyse(GridModel(ieee), resolve_layout("A1", ieee))["verdict"] == "observable"
+
+
+@pytest.mark.parametrize("cls", [EKF, UKF, DAE])
+def test_an_angle_a_turn_off_is_reported_on_its_branch(cls):
+    """An angle is defined modulo a turn. A filter whose unmeasured bus angle went round the other way
+    through a fault, or whose rotor estimate slipped a pole, holds a state physically the same as one
+    without the turn; its outputs must be the same too, not 360 degrees off for the rest of the record
+    (docs/kalman.md, "Angles a turn off"). One PMU at bus 39: bus 1 is unmeasured."""
+    d = check_data()
+    problem = d.problem.sub_problem((39,))
+    est = cls().fit(problem)
+    z = d.test.Z[0, :, 3:]
+    st, turned = est.init_state(d.test.events[0]), est.init_state(d.test.events[0])
+    for t in range(8):  # two streams of the same data: the same state
+        st, _ = est.step(st, z[t])
+        turned, _ = est.step(turned, z[t])
+    m = est.filter_model_
+    turned["theta_out"][m.bus_pos[1]] += 2 * np.pi  # the reported angle of bus 1 a turn ahead,
+    turned["zf"][m.bus_pos[1]] += 2 * np.pi  # and its output lag (for f) with it
+    turned["y"][m.sl["delta"].start + 2] -= 2 * np.pi  # the third machine's rotor a pole behind
+    for t in range(8, 11):
+        st, out = est.step(st, z[t])
+        turned, out_turned = est.step(turned, z[t])
+        np.testing.assert_allclose(out_turned, out, rtol=0, atol=1e-6)  # rounding of sin, cos at a turn off
