@@ -20,6 +20,7 @@ recomputed: the numbers are the cells' own sums (docs/kalman.md, "Angles a turn 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -46,9 +47,21 @@ def pool_without(sums: dict, drop) -> float:
     return pooled(sums, list(sums["kinds"]), index=keep)["l2rel"]
 
 
+def cells_table(results_dir: Path) -> pd.DataFrame:
+    """Every finished cell of the folder (``OUT/cells/*.json``: all runs' cells, where a run's
+    ``results.parquet`` lists only its own), one row each."""
+    cells = [json.loads(p.read_text()) for p in sorted((results_dir / "cells").glob("*.json"))]
+    df = pd.DataFrame([c for c in cells if not c.get("error")])
+    if df.empty:
+        raise SystemExit(f"{results_dir}: no finished cells in {results_dir / 'cells'}")
+    for k in WORLD:
+        if k not in df:
+            df[k] = np.nan
+    return df
+
+
 def rows(results_dir: Path, estimators, threshold_deg: float) -> list[list]:
-    df = pd.read_parquet(results_dir / "results.parquet")
-    df = df[df["status"] == "ok"] if "status" in df else df
+    df = cells_table(results_dir)
     out = []
     for _, cell in df[df["estimator_name"].isin(estimators)].iterrows():
         sums = read_scenario_sums(results_dir, cell["key"])
@@ -79,9 +92,9 @@ def main(argv=None) -> None:
     ap.add_argument("--threshold", type=float, default=90.0, help="RMS angle error that flags, degrees")
     ap.add_argument("--markdown", type=Path, help="also write the table to this file")
     args = ap.parse_args(argv)
-    if not (args.results / "results.parquet").exists():
-        raise SystemExit(f"{args.results}: no results.parquet (a results folder of dsebench run --out, "
-                         "or dsebench archive unpack, then dsebench report DIR --collect)")
+    if not (args.results / "cells").is_dir():
+        raise SystemExit(f"{args.results}: no cells/ folder (give a results folder of dsebench run --out, "
+                         "or one that dsebench archive unpack wrote)")
     table = rows(args.results, args.estimators.split(","), args.threshold)
     head = ["estimator", "world", "layout", "scenarios (angles flagged)", "pooled ℓ2,rel %",
             "without them", "linear, pooled", "linear, without them"]
