@@ -781,7 +781,10 @@ def _worlds_header(df) -> list[str]:
               "`linear`: ridge regression on SHRED's lag window); *floor*: the truth projected onto the SVD "
               f"basis, what no decoder to that basis can beat (not an estimator, never ranked); *({KNOWN})*: a "
               "Kalman filter given the exact grid and the fault, a reference rather than a deployable estimator. "
-              "See `docs/estimators.md`.", ""]
+              "See `docs/estimators.md`."
+              + (" *+I*: the same estimator given the PMUs' current channels besides V, θ, f (the current phasor "
+                 "of every branch terminal at each PMU bus: `channels = \"vtfi\"`, `docs/protocol.md`)."
+                 if "channels" in df.columns and (df["channels"].fillna("vtf") != "vtf").any() else ""), ""]
     return parts
 
 

@@ -35,6 +35,7 @@ import pandas as pd
 
 from dsebench.estimators.base import DEFAULT_PRECISION
 from dsebench.grid_models.errors import DsebenchError
+from dsebench.grid_models.pmu import DEFAULT_CHANNELS
 from dsebench.grid_models.storage import atomic_write, progress_bar, save_npz
 
 from .environment import code_version, environment
@@ -57,7 +58,7 @@ def dataset_for(suite_dataset: dict):
 
 
 def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_nominal_hz: float = 60.0,
-                    progress=False, simulator: str = "dsebench"):
+                    progress=False, simulator: str = "dsebench", channels: str = DEFAULT_CHANNELS):
     """The test trajectories X of the world (``simulator``, ``mismatch``), the PMU measurements Z
     of them, the world (None for the dataset itself) and which test scenarios it holds (``ok``:
     False where the world's simulator did not finish a scenario; those rows are left to the caller
@@ -65,9 +66,16 @@ def world_test_data(ds, mismatch: float, seed: int, test_idx, buses, pmu, *, f_n
 
     The measurements are drawn over the whole dataset with the test rows replaced by the world's,
     so that at mismatch 0 every scenario gets exactly the noise it always had, and in any world
-    the noise of a scenario does not depend on which world it is."""
+    the noise of a scenario does not depend on which world it is. ``channels`` ``"vtfi"``: the
+    current channels follow (:func:`with_currents`), each test row's on the grid it ran on."""
     X_test, world, ok = _world_rows(ds, simulator, mismatch, seed, test_idx, progress)
     Z = measured_with(ds, [(np.asarray(test_idx)[ok], X_test[ok])], buses, pmu, seed, f_nominal_hz)
+    if channels == "vtfi":
+        replaced = []
+        if world is not None:
+            pos = {int(i): j for j, i in enumerate(world.index)}
+            replaced = [(np.asarray(test_idx)[ok], world, [pos[int(i)] for i in np.asarray(test_idx)[ok]])]
+        Z = with_currents(ds, Z, buses, pmu, seed, replaced)
     return X_test, Z[test_idx], world, ok
 
 
@@ -86,6 +94,31 @@ def measured_with(ds, replaced, buses, pmu, seed: int, f_nominal_hz: float) -> n
     return Z
 
 
+def with_currents(ds, Z, buses, pmu, seed: int, replaced=()) -> np.ndarray:
+    """``Z`` (n, T', 3k), the V, theta, f channels of every scenario of ``ds`` (:func:`measured_with`),
+    with the ``vtfi`` current channels appended (n, T', 3k + 2c): the current phasor of every branch
+    terminal at each PMU bus (:mod:`dsebench.grid_models.currents`), computed from the same
+    trajectories' bus voltages on the design model, or, for the rows of each ``(rows, world,
+    world rows)`` of ``replaced``, on the world's grid of each row; their errors drawn over the whole
+    dataset from their own streams (the voltage channels are unchanged), a PMU's lost frames losing
+    its currents too."""
+    from dsebench.grid_models.currents import dataset_currents, lost_terminals, measure_terminal_currents
+
+    key = ("currents", ds.manifest["content_hash"], tuple(int(b) for b in buses))
+    if key not in _CURRENTS:
+        _CURRENTS.clear()
+        _CURRENTS[key] = dataset_currents(ds, buses)
+    i_all, rows = _CURRENTS[key]
+    if replaced:
+        i_all = i_all.copy()
+        for rows_idx, world, picks in replaced:
+            i_all[np.asarray(rows_idx, dtype=int)] = dataset_currents(ds, buses, index=picks, world=world)[0]
+    z_i, _ = measure_terminal_currents(i_all, pmu, seed=seed, dataset_rate=ds.rate,
+                                       lost=lost_terminals(Z, buses, rows))
+    return np.concatenate([Z, z_i], axis=2)
+
+
+_CURRENTS: dict = {}  # the design currents of one dataset and layout (a cell's, then its group's)
 _WORLDS: dict = {}
 
 
@@ -180,13 +213,13 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
     from dsebench.estimators.base import Problem, Trajectories
     from dsebench.grid_models.dynamics import GridModel
     from dsebench.grid_models.io import load_case
-    from dsebench.grid_models.pmu import PMUModel, channel_names
+    from dsebench.grid_models.pmu import PMUModel
 
     case = load_case(ds.manifest["spec"]["case"])
     buses = layout_buses(cell.layout, case)
     est = build_estimator(cell, case)
     grid = GridModel(case) if "grid_model" in est.needs else None
-    problem = Problem(tuple(buses), tuple(channel_names(buses)), tuple(ds.variable_names),
+    problem = Problem(tuple(buses), tuple(problem_channels(case, buses, cell.channels)), tuple(ds.variable_names),
                       tuple(ds.variables["unit"]), 1.0 / ds.rate, cell.noise, cell.dropout, grid,
                       cell.noise_model or None)
     pmu = PMUModel(alpha=cell.noise, dropout=cell.dropout, error_model=cell.noise_model or None)
@@ -195,7 +228,8 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
                  skip=est.skip_reason(problem))
     if state["skip"]:
         return state
-    Z, X = training_data(ds, buses, pmu, cell.seed, float(case.frequency_hz), cell.estimator.train_mismatch)
+    Z, X = training_data(ds, buses, pmu, cell.seed, float(case.frequency_hz), cell.estimator.train_mismatch,
+                         cell.channels)
 
     def part(name):  # no events: a fit must not depend on the world it will be scored in
         idx = ds.split_index(name)
@@ -218,6 +252,21 @@ def _fit_now(cell, ds, fit_key, evaluation, out_dir, state):
     state["fit_s"], state["fit_code"] = time.perf_counter() - t0, code_version()
     _save_fit(est, fit_dir, state["fit_s"])
     return state
+
+
+def problem_channels(case, buses, channels: str = DEFAULT_CHANNELS) -> list[str]:
+    """The names of the PMU channels of ``buses`` in the channel set ``channels``: V, theta, f of
+    each bus in order, then (``"vtfi"``) the Ire, Iim of each branch terminal at each bus
+    (:func:`dsebench.grid_models.currents.branches_at`'s order)."""
+    from dsebench.grid_models.pmu import channel_names, check_channels
+
+    names = channel_names(buses)
+    if check_channels(channels) == "vtfi":
+        from dsebench.grid_models.currents import branches_at, current_channel_names
+        from dsebench.grid_models.dynamics import GridModel
+
+        names += current_channel_names(branches_at(GridModel(case), buses))
+    return names
 
 
 def fit_store_key(cell: Cell, est, problem, train, val) -> str:
@@ -323,16 +372,20 @@ def _estimator_classes(est):
                 yield from _estimator_classes(item)
 
 
-def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch: float = 0.0):
+def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch: float = 0.0,
+                  channels: str = DEFAULT_CHANNELS):
     """(Z, X) of every scenario, from which a fit takes its training and validation rows.
 
     ``train_mismatch`` 0: the dataset's own trajectories (the design model). Above 0 (randomised
     designs): the training and validation scenarios' rows come from the worlds of those splits at
     that mismatch, each scenario on its own drawn grid (:func:`dsebench.grid_models.worlds.world_entropy`:
     their seeds never meet a test world's); the test rows stay the dataset's, and no fit uses them.
-    The measurements are drawn as :func:`world_test_data` draws them (:func:`measured_with`)."""
+    The measurements are drawn as :func:`world_test_data` draws them (:func:`measured_with`, and
+    :func:`with_currents` for ``channels`` ``"vtfi"``)."""
     if not train_mismatch:
         Z, _ = ds.measurements(buses, pmu, seed=seed, f_nominal_hz=f_nominal_hz)
+        if channels == "vtfi":
+            Z = with_currents(ds, Z, buses, pmu, seed)
         return Z, np.asarray(ds.X, dtype=np.float64)
     from dsebench.grid_models.worlds import build_world
 
@@ -340,7 +393,10 @@ def training_data(ds, buses, pmu, seed: int, f_nominal_hz: float, train_mismatch
     X = np.array(ds.X, dtype=np.float64)
     for w in worlds:
         X[w.index] = w.X
-    return measured_with(ds, [(w.index, w.X) for w in worlds], buses, pmu, seed, f_nominal_hz), X
+    Z = measured_with(ds, [(w.index, w.X) for w in worlds], buses, pmu, seed, f_nominal_hz)
+    if channels == "vtfi":
+        Z = with_currents(ds, Z, buses, pmu, seed, [(w.index, w, None) for w in worlds])
+    return Z, X
 
 
 def _save_fit(est, fit_dir: Path, fit_s: float) -> None:
@@ -377,7 +433,7 @@ def _run(cell: Cell, suite_dataset, evaluation, out_dir: Path, state: dict) -> d
         test_idx = test_idx[:cap]
     X_test, Z_test, world, ok = world_test_data(ds, cell.mismatch, cell.seed, test_idx, st["buses"], st["pmu"],
                                                 f_nominal_hz=float(st["case"].frequency_hz),
-                                                simulator=cell.simulator)
+                                                simulator=cell.simulator, channels=cell.channels)
     n_world_failed = int((~ok).sum())  # scenarios the world's simulator did not finish: counted, not scored
     test_idx, X_test, Z_test = np.asarray(test_idx)[ok], X_test[ok], Z_test[ok]
     if not len(test_idx):
@@ -539,7 +595,7 @@ def step_latency(est, test, steps):
 
 
 # ---- the sweep --------------------------------------------------------------------------------
-SELECT_KEYS = ("estimator", "layout", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed")
+SELECT_KEYS = ("estimator", "layout", "channels", "noise", "noise_model", "dropout", "simulator", "mismatch", "events", "seed")
 
 
 def select(cells, only: str | None):

@@ -29,6 +29,8 @@ A suite::
     layout = ["A5", "A8", "16,39"]       # layout names or explicit bus lists
     noise = [0.0, 0.15, "c37.118"]       # PMU noise level alpha, or a named PMU error model
     dropout = [0.0]                      # PMU frame-loss probability
+    channels = ["vtf", "vtfi"]           # what each PMU reports: V, theta, f (the default), or those and
+                                         #   the current phasor of every branch terminal at its bus
     mismatch = [0.0, 0.05]               # the world: test trajectories from a grid that differs from the
                                          #   design model by up to this fraction (0: the design model itself)
     events = ["oracle", "breakers"]      # what estimators are told of events: oracle, breakers, none
@@ -37,8 +39,8 @@ A suite::
                                          #   "andes" pairs with mismatch 0 only
     seeds = [0]
 
-A fit depends on the estimator, its parameters, the layout, noise, dropout, seed and the
-training data; ``simulator``, ``mismatch`` and ``events`` are the world it is scored in. The runner fits each
+A fit depends on the estimator, its parameters, the layout, channels, noise, dropout, seed and
+the training data; ``simulator``, ``mismatch`` and ``events`` are the world it is scored in. The runner fits each
 estimator once per fit point and scores it in every world of the sweep (see
 :mod:`dsebench.bench.runner`).
 """
@@ -53,7 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from dsebench.grid_models.errors import DsebenchError
-from dsebench.grid_models.pmu import parse_noise
+from dsebench.grid_models.pmu import DEFAULT_CHANNELS, check_channels, parse_noise
 
 SUITES_DIR = Path(__file__).resolve().parent / "suites"
 
@@ -61,15 +63,17 @@ TOP_KEYS = {"name", "description", "dataset", "evaluation", "estimators", "sweep
 DATASET_KEYS = {"preset", "scenarios", "seed"}
 EVAL_KEYS = {"test_scenarios", "latency_steps", "breaker_delay"}
 ESTIMATOR_KEYS = {"name", "label", "params", "layouts", "train_mismatch", "layout_seeds"}
-SWEEP_KEYS = {"layout", "noise", "dropout", "mismatch", "events", "simulator", "seeds"}
-SWEEP_DEFAULTS = {"noise": [0.0], "dropout": [0.0], "mismatch": [0.0], "events": ["oracle"],
-                  "simulator": ["dsebench"], "seeds": [0]}
+SWEEP_KEYS = {"layout", "channels", "noise", "dropout", "mismatch", "events", "simulator", "seeds"}
+SWEEP_DEFAULTS = {"channels": [DEFAULT_CHANNELS], "noise": [0.0], "dropout": [0.0], "mismatch": [0.0],
+                  "events": ["oracle"], "simulator": ["dsebench"], "seeds": [0]}
 #: the simulators a world's test trajectories may come from (docs/protocol.md)
 SIMULATORS = ("dsebench", "andes")
 #: axes of earlier versions, and what replaced them
 RETIRED_KEYS = {"model_error": "mismatch (the grid that makes the test data differs from the design model, "
                                "for every estimator)",
                 "topology_known": 'events ("oracle" for true, "none" for false, or "breakers")'}
+#: what a row's label gets for its channel set: none for V, theta, f; " +I" with the current channels
+CHANNEL_MARKS = {DEFAULT_CHANNELS: "", "vtfi": " +I"}
 #: the axes that say in which world a fitted estimator is scored (not what it is fitted on)
 WORLD_AXES = ("simulator", "mismatch", "events")
 
@@ -114,19 +118,25 @@ class Cell:
     seed: int
     noise_model: str = ""  # a named PMU error model ("c37.118") on top of alpha, or ""
     simulator: str = "dsebench"  # the simulator of the test trajectories: dsebench's own, or "andes"
+    channels: str = DEFAULT_CHANNELS  # what each PMU reports (grid_models.pmu.CHANNEL_SETS)
 
     def identity(self) -> dict:
-        return {"suite": self.suite, "estimator": self.estimator.label, "estimator_name": self.estimator.name,
+        # a row per channel set: the board ranks "DAE" and "DAE +I" (with the current channels) side by side
+        label = self.estimator.label + CHANNEL_MARKS.get(self.channels, f" [{self.channels}]")
+        return {"suite": self.suite, "estimator": label, "estimator_name": self.estimator.name,
                 "params": json.dumps(self.estimator.params, sort_keys=True), "layout": self.layout,
-                "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
+                "channels": self.channels, "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
                 "simulator": self.simulator, "mismatch": self.mismatch, "events": self.events, "seed": self.seed,
                 "train_mismatch": self.estimator.train_mismatch}
 
     def fit_key(self, dataset_hash: str, code_version: str) -> str:
         """What the fitted estimator depends on: everything but the world."""
-        payload = json.dumps({"estimator": self.estimator.key(), "dataset": dataset_hash, "layout": self.layout,
-                              "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
-                              "seed": self.seed, "code": code_version}, sort_keys=True)
+        payload = {"estimator": self.estimator.key(), "dataset": dataset_hash, "layout": self.layout,
+                   "noise": self.noise, "noise_model": self.noise_model, "dropout": self.dropout,
+                   "seed": self.seed, "code": code_version}
+        if self.channels != DEFAULT_CHANNELS:  # (V, theta, f cells keep the payload they had before this axis)
+            payload["channels"] = self.channels
+        payload = json.dumps(payload, sort_keys=True)
         return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
     def key(self, dataset_hash: str, code_version: str, evaluation: dict | None = None) -> str:
@@ -154,16 +164,17 @@ class Suite:
         for est in self.estimators:
             layouts = ["+".join(est.layouts)] if est.layouts else self.sweep["layout"]
             seeds_at = dict(est.layout_seeds)
-            points = ((lay, noise, dropout, seed, *world) for lay in layouts
-                      for noise, dropout, seed, *world in itertools.product(
-                          self.sweep["noise"], self.sweep["dropout"], seeds_at.get(lay, self.sweep["seeds"]),
-                          self.sweep.get("simulator", ["dsebench"]), self.sweep["mismatch"], self.sweep["events"]))
-            for layout, noise, dropout, seed, simulator, mismatch, events in points:
+            points = ((lay, chans, noise, dropout, seed, *world) for lay in layouts
+                      for chans, noise, dropout, seed, *world in itertools.product(
+                          self.sweep.get("channels", [DEFAULT_CHANNELS]), self.sweep["noise"], self.sweep["dropout"],
+                          seeds_at.get(lay, self.sweep["seeds"]), self.sweep.get("simulator", ["dsebench"]),
+                          self.sweep["mismatch"], self.sweep["events"]))
+            for layout, chans, noise, dropout, seed, simulator, mismatch, events in points:
                 if simulator != "dsebench" and mismatch:
                     continue  # another simulator re-simulates the design case itself (docs/protocol.md)
                 alpha, model = parse_noise(noise)
                 out.append(Cell(self.name, est, str(layout), alpha, float(dropout), float(mismatch), str(events),
-                                int(seed), model or "", str(simulator)))
+                                int(seed), model or "", str(simulator), str(chans)))
         return out
 
 
@@ -283,7 +294,7 @@ def load_suite(spec: str) -> Suite:
         _fail(path, "sweep.layout", "missing")
     sweep = {"layout": _list_of(path, "sweep.layout", sw["layout"], str)}
     for k, default in SWEEP_DEFAULTS.items():
-        kind = {"noise": (float, str), "dropout": float, "mismatch": float, "events": str, "simulator": str,
+        kind = {"channels": str, "noise": (float, str), "dropout": float, "mismatch": float, "events": str, "simulator": str,
                 "seeds": int}[k]
         sweep[k] = _list_of(path, f"sweep.{k}", sw.get(k, default), kind)
     for i, a in enumerate(sweep["noise"]):
@@ -291,6 +302,11 @@ def load_suite(spec: str) -> Suite:
             parse_noise(a)
         except DsebenchError as exc:
             _fail(path, f"sweep.noise[{i}]", str(exc))
+    for i, c in enumerate(sweep["channels"]):
+        try:
+            check_channels(c, f"sweep.channels[{i}]")
+        except DsebenchError as exc:
+            _fail(path, f"sweep.channels[{i}]", str(exc).split(": ", 1)[1])
     for p in sweep["dropout"]:
         if not 0 <= p < 1:
             _fail(path, "sweep.dropout", f"dropout {p} must lie in [0, 1)")

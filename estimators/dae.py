@@ -237,7 +237,8 @@ class DAE(_KalmanBase):
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
         events = as_event_info(events)
-        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events)
+        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events,
+                           currents=self.currents_)
         m = self.filter_model_
         nb = m.n_bus
         ys = [m.admittance(proc.op, topo) for topo in proc.topologies]
@@ -316,22 +317,27 @@ class DAE(_KalmanBase):
         m = self.filter_model_
         n, nb = proc.n, m.n_bus
         y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
-        h = self._pmu_h(proc, y, v)[keep]
+        h = self._pmu_h(proc, y, v, proc.segment_before(t))[keep]
         r_pmu = z[keep] - h
-        theta = (keep % 3) == 1
+        theta = ((keep % 3) == 1) & (keep < proc.m3)
         r_pmu[theta] = _wrap_deg(r_pmu[theta])
         g = self._balance(st, proc, y, v, t)
         return np.concatenate([r_pmu, -g.real, -g.imag]), g
 
-    def _pmu_h(self, proc, y, v):
-        """PMU channels (3k,) from the bus voltages v (n_bus,) and the lag states: V, theta deg, f."""
+    def _pmu_h(self, proc, y, v, seg):
+        """PMU channels (3k + 2c,) from the bus voltages v (n_bus,) and the lag states: V, theta deg,
+        f, then each current channel's Re and Im, I = Yc V in the topology ``seg``: linear in u."""
         zl = y[proc.nx:]
         vp = v[proc.cols]
         theta = zl + _wrap_rad(np.angle(vp) - zl)
-        out = np.empty(3 * len(proc.cols))
-        out[0::3] = np.abs(vp)
-        out[1::3] = np.rad2deg(theta)
-        out[2::3] = 1.0 + (theta - zl) / (self.filter_model_.omega_b * self.pmu_tf)
+        out = np.empty(proc.n_meas)
+        m3 = proc.m3
+        out[0:m3:3] = np.abs(vp)
+        out[1:m3:3] = np.rad2deg(theta)
+        out[2:m3:3] = 1.0 + (theta - zl) / (self.filter_model_.omega_b * self.pmu_tf)
+        if proc.currents:
+            i = proc.y_cur[id(proc.ctx[seg])] @ v
+            out[m3::2], out[m3 + 1::2] = i.real, i.imag
         return out
 
     def _balance(self, st, proc, y, v, t):
@@ -357,7 +363,7 @@ class DAE(_KalmanBase):
         y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
         seg = proc.segment_before(t)
         ctx = proc.ctx[seg]
-        parts = [self._pmu_triplets(proc, v, keep)]
+        parts = [self._pmu_triplets(proc, v, keep, seg)]
         yr = st["Yri"][seg]  # COO of [[G, -B], [B, G]]: the balance rows' u columns
         parts.append((yr.row, yr.col + n, yr.data))
         parts.append(self._emf_triplets(proc, y, ctx))
@@ -369,9 +375,11 @@ class DAE(_KalmanBase):
         vals = np.concatenate([p[2] for p in parts])
         return rows, cols, vals, (mp + 2 * nb, n + 2 * nb)
 
-    def _pmu_triplets(self, proc, v, keep):
+    def _pmu_triplets(self, proc, v, keep, seg):
         """The PMU rows' derivatives: V, theta (deg) and f of PMU j in its bus's Re V, Im V, and f in
-        its lag state; only the channels ``keep``, renumbered in their order."""
+        its lag state; a current channel's Re I, Im I in the Re V, Im V of its branch's buses (the
+        constant entries of Yc in the topology ``seg``); only the channels ``keep``, renumbered in
+        their order."""
         m = self.filter_model_
         n, nb = proc.n, m.n_bus
         k = len(proc.cols)
@@ -390,8 +398,15 @@ class DAE(_KalmanBase):
         rows.append(3 * j + 2)
         cols.append(proc.nx + j)
         vals.append(np.full(k, -1.0 / kf))
+        if proc.currents:  # Re I = G u_re - B u_im, Im I = B u_re + G u_im with Yc = G + jB
+            term, bus = np.nonzero(proc.y_cur[id(proc.ctx[seg])])
+            yc = proc.y_cur[id(proc.ctx[seg])][term, bus]
+            r_re, r_im = proc.m3 + 2 * term, proc.m3 + 2 * term + 1
+            rows += [r_re, r_re, r_im, r_im]
+            cols += [n + bus, n + nb + bus, n + bus, n + nb + bus]
+            vals += [yc.real, -yc.imag, yc.imag, yc.real]
         rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-        new = np.full(3 * k, -1)
+        new = np.full(proc.n_meas, -1)
         new[keep] = np.arange(keep.size)
         ok = new[rows] >= 0
         return new[rows[ok]], cols[ok], vals[ok]
@@ -452,8 +467,14 @@ class DAE(_KalmanBase):
         sg2 = self.sigma_g_**2
         s = self._start(proc, s_pr, z, keep)
         mp = keep.size
+        # the current channels' rows among the kept ones, and their terminal (Huber-weighted pairs)
+        cur = np.flatnonzero(keep >= proc.m3)
+        term = (keep[cur] - proc.m3) // 2
         for it in range(int(self.iterations)):
             r, g = self.residuals(st, proc, s, z, keep, t)
+            if cur.size:  # a terminal whose current the model's branch does not explain (a fault on it)
+                r2 = self.r_[keep] ** 2
+                r2[cur] /= self._current_weights(r[cur], r2[cur], term)[term]
             rows, cols, vals, shape = self._jacobian_triplets(st, proc, s, keep, t)
             pattern = self._pattern(st, proc, t, keep, rows, cols, shape)
             Jy, u_vals = pattern.split(vals)
@@ -487,6 +508,16 @@ class DAE(_KalmanBase):
             P_post[:nx, :nx] = P_prior[:nx, :nx]
         return s[:n], 0.5 * (P_post + P_post.T), s[n:], value, mp, bool(np.min(w) < INJECTION_W)
 
+    def _current_weights(self, r, r2, term):
+        """Huber's weights per current terminal on its rows' residuals r (standardised by their noise
+        r2): rho = sqrt of the mean of r^2 / r2 over the terminal's kept rows. A line with a fault
+        nobody told of carries a current its two-port does not give; this weight makes its channels
+        an outlier, as the balance weights make its buses an unknown injection. Indexed by terminal."""
+        n_t = int(term.max()) + 1
+        rho = np.sqrt(np.bincount(term, weights=r**2 / r2, minlength=n_t)
+                      / np.maximum(np.bincount(term, minlength=n_t), 1))
+        return np.minimum(1.0, self.huber_c / np.maximum(rho, 1e-300))
+
     def _pattern(self, st, proc, t, keep, rows, cols, shape):
         """J's sparsity in this frame's topology and channels (:class:`_JacobianPattern`), built on
         first use and kept in the stream's state."""
@@ -504,11 +535,12 @@ class DAE(_KalmanBase):
         current over the machines)."""
         s = s_pr.copy()
         nb = self.filter_model_.n_bus
-        have = np.zeros(3 * len(proc.cols), bool)
+        have = np.zeros(proc.n_meas, bool)
         have[keep] = True
-        ok = have[0::3] & have[1::3]
+        m3 = proc.m3
+        ok = have[0:m3:3] & have[1:m3:3]
         b = proc.cols[ok]
-        v = z[0::3][ok] * np.exp(1j * np.deg2rad(z[1::3][ok]))
+        v = z[0:m3:3][ok] * np.exp(1j * np.deg2rad(z[1:m3:3][ok]))
         s[proc.n + b], s[proc.n + nb + b] = v.real, v.imag
         return s
 

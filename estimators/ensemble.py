@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from dsebench.grid_models.errors import DsebenchError
 
 from .base import DEFAULT_PRECISION, Estimator, InvalidParameter, StreamEstimates
+
+
+def member_view(problem, layout):
+    """(the sub-problem, its channels' indices in the problem's) of the PMUs at the buses ``layout``:
+    each bus's V, theta, f (:meth:`Problem.sub_problem`'s), then the current channels of those
+    buses (the ``vtfi`` set's, which follow all V, theta, f), in the problem's order."""
+    sub, idx = problem.sub_problem(layout), problem.channel_index(layout)
+    buses = {int(b) for b in layout}
+    extra = [j for j in range(3 * len(problem.layout), problem.n_channels)
+             if int(str(problem.channels[j]).split("_")[1]) in buses]
+    if not extra:
+        return sub, idx
+    return (dataclasses.replace(sub, channels=sub.channels + tuple(problem.channels[j] for j in extra)),
+            np.concatenate([idx, np.asarray(extra, dtype=int)]))
 
 
 class Ensemble(Estimator):
@@ -34,7 +50,7 @@ class Ensemble(Estimator):
 
     def skip_reason(self, problem):
         for m, lay in zip(self.members, self._layouts(problem)):
-            why = m.skip_reason(problem.sub_problem(lay))
+            why = m.skip_reason(member_view(problem, lay)[0])
             if why:
                 return why
         return None
@@ -65,8 +81,7 @@ class Ensemble(Estimator):
     def _fit(self, problem, train, val, seed):
         self.fitted_members_, self.channel_index_ = [], []
         for i, (m, lay) in enumerate(zip(self.members, self._layouts(problem))):
-            sub = problem.sub_problem(lay)
-            idx = problem.channel_index(lay)
+            sub, idx = member_view(problem, lay)
             tr = None if train is None else type(train)(train.Z[:, :, idx], train.X, train.events)
             va = None if val is None else type(val)(val.Z[:, :, idx], val.X, val.events)
             self.fitted_members_.append(m.clone().fit(sub, tr, va, seed=seed + i))
@@ -136,4 +151,4 @@ class Ensemble(Estimator):
     def _restore(self, arrays, directory):
         self.fitted_members_ = [Estimator.load(directory / f"member_{i}", self.problem_.grid)
                                 for i in range(len(self.members))]
-        self.channel_index_ = [self.problem_.channel_index(lay) for lay in self._layouts(self.problem_)]
+        self.channel_index_ = [member_view(self.problem_, lay)[1] for lay in self._layouts(self.problem_)]

@@ -35,8 +35,8 @@ P0_BASE = {"delta": 0.01, "omega": 1e-4, "psifd": 0.01, "psi1d": 0.01, "psi1q": 
            "ll": 0.01, "sexs_ll": 0.01, "sexs_efd": 0.01, "st1_vm": 0.01, "st1_ll": 0.01, "st1_va": 0.1,
            "st1_xf": 0.01, "st3_vc": 0.01, "st3_ll": 0.01, "st3_vr": 0.1, "st3_vm": 0.01,
            "g1_ll": 0.01, "g1_gv": 0.01, "g1_x4": 0.01, "g1_x5": 0.01, "g1_x6": 0.01, "g1_x7": 0.01}
-#: PMU accuracy floor per channel kind (V p.u., theta deg, f p.u.)
-R_FLOOR = {"V": 1e-3, "theta": 0.05, "f": 1e-4}
+#: PMU accuracy floor per channel kind (V p.u., theta deg, f p.u.; a current component p.u., as V)
+R_FLOOR = {"V": 1e-3, "theta": 0.05, "f": 1e-4, "Ire": 1e-3, "Iim": 1e-3}
 
 # angles to [-180, 180] degrees / [-pi, pi] rad: a - period * round(a / period), four times faster than
 # the modulo form (a + 180) % 360 - 180 on the UKF's (2n + 1, k) arrays, and equal to it but at +-180
@@ -53,9 +53,11 @@ def _wrap_rad(a):
 class GridProcess:
     """The filter's process and measurement functions for one scenario (batched over rows of y)."""
 
-    def __init__(self, model: GridModel, layout, dt, substeps, pmu_tf, events=None):
+    def __init__(self, model: GridModel, layout, dt, substeps, pmu_tf, events=None, currents=()):
         """``events``: the :class:`dsebench.estimators.events.EventInfo` the filter is told (None: no event,
-        the intact configuration); the filter models exactly the topologies it lists."""
+        the intact configuration); the filter models exactly the topologies it lists. ``currents``:
+        the ``(bus, branch, end)`` of each current channel pair the PMUs report after their V,
+        theta, f (:func:`dsebench.grid_models.currents.rows_of_channels`; none by default)."""
         events = as_event_info(events)
         self.m = model
         self.op = model.operating_point(events.outages if events is not None else ())
@@ -66,6 +68,19 @@ class GridProcess:
         self.cols = np.array([model.bus_pos[int(b)] for b in layout])
         # the rows of the network map at the PMU buses, per topology: V_pmu = E'' @ m_pmu.T
         self.m_pmu = {id(c): c.m_bus[0][self.cols].T.copy() for c in self.ctx}
+        # the current channels: I = Yc V_bus in each topology (the configuration's outages included),
+        # so I = E'' @ m_cur with m_cur = (Yc m_bus)^T (n_gen, c), as V_pmu = E'' @ m_pmu
+        self.currents = list(currents)
+        self.m3 = 3 * len(self.cols)  # the V, theta, f channels come first; the currents' 2c follow
+        self.n_meas = self.m3 + 2 * len(self.currents)
+        self.y_cur, self.m_cur = {}, {}
+        if self.currents:
+            from dsebench.grid_models.currents import terminal_admittance
+
+            for c, topo in zip(self.ctx, self.topologies):
+                yc = terminal_admittance(model, self.currents, topo, self.op.outages)
+                self.y_cur[id(c)] = yc
+                self.m_cur[id(c)] = (yc @ c.m_bus[0]).T.copy()
         self.nx = model.n_states
         self.n = self.nx + len(self.cols)
         # the states the measurements depend on (through E'' and the lag): H's non-zero columns
@@ -139,6 +154,9 @@ class GridProcess:
         batch = copy.copy(self)
         # the model's (G, rows, cols) form of the maps: each process keeps its own transposed, (n_gen, k)
         batch.m_pmu = {id(gctx): np.stack([p.m_pmu[id(c)] for p, c in zip(procs, ctxs)]).transpose(0, 2, 1)}
+        if self.currents:
+            batch.m_cur = {id(gctx): np.stack([p.m_cur[id(c)] for p, c in zip(procs, ctxs)]).transpose(0, 2, 1)}
+            batch.y_cur = {id(gctx): np.stack([p.y_cur[id(c)] for p, c in zip(procs, ctxs)])}
         return batch, gctx
 
     def rhs(self, y, ctx, v_bus=None):
@@ -229,19 +247,34 @@ class GridProcess:
         return out
 
     def measure(self, y, t):
-        """PMU channels (B, 3k): V p.u., theta deg, f p.u. at the PMU buses, state y at time t."""
+        """PMU channels (B, 3k + 2c): V p.u., theta deg, f p.u. at the PMU buses, then the real and
+        imaginary parts of each current channel's phasor (p.u.), state y at time t."""
         return self.measure_in(y, self.ctx_before(t))
 
     def measure_in(self, y, ctx):
         """:meth:`measure` in the topology ``ctx``."""
         x, z = y[:, : self.nx], y[:, self.nx:]
-        v = self._v_pmu(x, ctx)
+        emf = self.m.emf(x, ctx) if self.currents else None
+        v = self._v_pmu(x, ctx, emf)
         theta = z + _wrap_rad(np.angle(v) - z)  # the angle nearest the lag state z
-        out = np.empty((y.shape[0], 3 * len(self.cols)))
-        out[:, 0::3] = np.abs(v)
-        out[:, 1::3] = np.rad2deg(theta)
-        out[:, 2::3] = 1.0 + (theta - z) / (self.m.omega_b * self.tf)
+        out = np.empty((y.shape[0], self.n_meas))
+        m3 = self.m3
+        out[:, 0:m3:3] = np.abs(v)
+        out[:, 1:m3:3] = np.rad2deg(theta)
+        out[:, 2:m3:3] = 1.0 + (theta - z) / (self.m.omega_b * self.tf)
+        if self.currents:
+            i = self._i_terminal(x, ctx, emf)
+            out[:, m3::2], out[:, m3 + 1::2] = i.real, i.imag
         return out
+
+    def _i_terminal(self, x, ctx, emf):
+        """The current channels' phasors (B, c) complex p.u. at states x in the topology ``ctx``."""
+        if ctx.z_bus is not None:  # ZIP loads: the full nonlinear network, then the terminals' rows
+            yc = self.y_cur[id(ctx)]
+            v = self.m.network(x, ctx, emf=emf)
+            return v @ yc.T if yc.ndim == 2 else apply_map(yc, v)  # (grouped: (G, c, n_bus))
+        m_cur = self.m_cur[id(ctx)]
+        return emf[0] @ m_cur if m_cur.ndim == 2 else apply_map(m_cur, emf[0])
 
     def jacobian_rhs(self, y, ctx, eps=None):
         """A = d rhs / dy (n, n) by forward differences, one batched call: a row per EMF state, a
@@ -307,7 +340,7 @@ class GridProcess:
         return self.propagate_linearized(y, t0, t1)[1]
 
     def jacobian_measure(self, y, t):
-        """H = d measure / dy (3k, n) by forward differences in the states the PMUs see: the
+        """H = d measure / dy (3k + 2c, n) by forward differences in the states the PMUs see: the
         subtransient EMF's (delta and the four fluxes) and the PMU lag states; the other columns
         (speeds, exciters, governors) are exactly zero, since V and theta depend on the EMFs only."""
         pert, eps = self.measure_jacobian_rows(y)
@@ -325,9 +358,10 @@ class GridProcess:
         """H from the measurements ``h`` of :meth:`measure_jacobian_rows`'s states."""
         cols = self.h_cols
         d = h[:-1] - h[-1]
-        d[:, 1::3] = _wrap_deg(d[:, 1::3])
+        m3 = self.m3  # (the current channels that follow are no angles)
+        d[:, 1:m3:3] = _wrap_deg(d[:, 1:m3:3])
         k = self.m.omega_b * self.tf  # f - 1 = (theta - z)/(omega_b Tf), also an angle in disguise
-        d[:, 2::3] = _wrap_rad(d[:, 2::3] * k) / k
+        d[:, 2:m3:3] = _wrap_rad(d[:, 2:m3:3] * k) / k
         H = np.zeros((h.shape[1], len(y)))
         H[:, cols] = (d / eps[:, None]).T
         return H

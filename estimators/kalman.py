@@ -81,6 +81,8 @@ import functools
 import numpy as np
 from scipy.stats import chi2
 
+from dsebench.grid_models.currents import rows_of_channels
+
 from .base import GRID_MODEL, Estimator, StreamEstimates, check_rules, in_range
 from .events import as_event_info
 from .grid_process import EPS_T, P0_BASE, Q_BASE, R_FLOOR, GridProcess, _wrap_deg
@@ -184,25 +186,31 @@ class _KalmanBase(Estimator):
         self.layout_ = layout
         self.dt_ = float(problem.dt)
         inflate = 1.0 + 20.0 * float(self.model_error)
-        proc = GridProcess(m, layout, self.dt_, self.substeps, self.pmu_tf)
+        self.currents_ = rows_of_channels(m, problem.channels)
+        proc = GridProcess(m, layout, self.dt_, self.substeps, self.pmu_tf, currents=self.currents_)
         kinds = proc.kinds()
         self.q_ = np.array([Q_BASE[k] for k in kinds]) * self.q_scale * inflate
         self.p0_ = np.array([P0_BASE[k] for k in kinds]) * inflate
         s_ref = self._signal_spread(problem, train, proc)
         floor = np.array([R_FLOOR[c.split("_")[0]] for c in problem.channels])
-        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2 + self._error_model_sigma(problem) ** 2)
+        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2 + self._error_model_sigma(problem, proc) ** 2)
         self.observability_ = analyse(m, layout, dt=self.dt_, substeps=self.substeps, pmu_tf=self.pmu_tf,
-                                      r_std=self.r_)
+                                      r_std=self.r_, currents=self.currents_)
         self._outputs_map(problem)
 
     @staticmethod
-    def _error_model_sigma(problem):
-        """The per-channel error of the PMUs' named error model (a compliant PMU's datasheet), else 0."""
+    def _error_model_sigma(problem, proc):
+        """The per-channel error of the PMUs' named error model (a compliant PMU's datasheet), else 0;
+        a current channel's at the design operating point's current of its terminal."""
         if not problem.noise_model:
             return np.zeros(problem.n_channels)
         from dsebench.grid_models.pmu import c37_118_sigma
 
-        return c37_118_sigma(problem.channels, f_nominal_hz=problem.grid.case.frequency_hz)
+        i = np.zeros(problem.n_channels)
+        if proc.currents:
+            i0 = np.abs(proc.y_cur[id(proc.ctx[0])] @ proc.op.v0)
+            i[proc.m3::2] = i[proc.m3 + 1::2] = i0
+        return c37_118_sigma(problem.channels, f_nominal_hz=problem.grid.case.frequency_hz, i=i)
 
     def _signal_spread(self, problem, train, proc):
         """Typical std of each channel over a fault trajectory (train data, else own-model faults)."""
@@ -216,9 +224,16 @@ class _KalmanBase(Estimator):
 
         scen = [Scenario(fault=Fault(branch=b, location=0.5), t_fault=0.5, t_clear=0.6)
                 for b in ("16-17", "4-5", "26-27") if b in self.filter_model_.branch_names]
-        res = simulate(self.filter_model_, scen or [Scenario()], duration=3.0)
+        scen = scen or [Scenario()]
+        res = simulate(self.filter_model_, scen, duration=3.0)
         names = [v["name"] for v in variable_table(self.filter_model_)]
-        Z, _ = measure(res.full_state(), names, self.layout_)
+        X = res.full_state()
+        Z, _ = measure(X, names, self.layout_)
+        if proc.currents:  # the currents' spread over the same faults, on the filter's own model
+            from dsebench.grid_models.currents import terminal_currents_of
+
+            Z = np.concatenate([Z, terminal_currents_of(self.filter_model_, scen, res.t, X, names, proc.currents)],
+                               axis=2)
         return np.nanmean(np.nanstd(Z, axis=1), axis=0)
 
     def _outputs_map(self, problem):
@@ -261,7 +276,8 @@ class _KalmanBase(Estimator):
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
         events = as_event_info(events)
-        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events)
+        proc = GridProcess(self.filter_model_, self.layout_, self.dt_, self.substeps, self.pmu_tf, events,
+                           currents=self.currents_)
         # the disturbance rules run when the filter is not told the fault (events breakers or none)
         handling = bool(self.disturbance_handling) and not (events is not None and events.knows_fault)
         return {"proc": proc, "k": 0, "t": 0.0, "y": proc.y0(), "P": np.diag(self.p0_**2), "nis": [],
@@ -340,7 +356,7 @@ class _KalmanBase(Estimator):
         H_all = yield (proc, "jacobian_measure", y, t)
         h_all = (yield (proc, "measure", y[None], t))[0]
         res = z - h_all
-        res[1::3] = _wrap_deg(res[1::3])
+        res[1:proc.m3:3] = _wrap_deg(res[1:proc.m3:3])
         hc = proc.h_cols
         Hc = H_all[np.ix_(keep, hc)]
         PHT = P[:, hc] @ Hc.T
@@ -390,23 +406,24 @@ class _KalmanBase(Estimator):
         w = np.minimum(1.0, HUBER_C / np.maximum(r, 1e-300))
         return r2 / w
 
-    @staticmethod
-    def _usable_channels(z):
+    def _usable_channels(self, z):
         """Finite channels, without the angle and frequency of a PMU whose voltage is below 0.1 p.u.:
-        near a bolted fault the phase angle is undefined (PMUs flag such data as invalid)."""
+        near a bolted fault the phase angle is undefined (PMUs flag such data as invalid). A current
+        channel stays usable: its phasor is defined at any voltage."""
         ok = np.isfinite(z)
-        dead = np.flatnonzero(ok[0::3] & (np.nan_to_num(z[0::3], nan=1.0) < V_MIN_ANGLE))
+        m3 = 3 * len(self.layout_)
+        dead = np.flatnonzero(ok[0:m3:3] & (np.nan_to_num(z[0:m3:3], nan=1.0) < V_MIN_ANGLE))
         ok[3 * dead + 1] = False
         ok[3 * dead + 2] = False
         return np.flatnonzero(ok)
 
     def _align_angles(self, proc, y, z):
         """Shift all angles by the mean offset between the first frame and the model's steady state."""
-        theta = z[1::3]
+        theta = z[1:proc.m3:3]
         ok = np.isfinite(theta)
         if not ok.any():
             return y
-        model_theta = (yield (proc, "measure", y[None], 0.0))[0, 1::3]
+        model_theta = (yield (proc, "measure", y[None], 0.0))[0, 1:proc.m3:3]
         shift = np.deg2rad(np.mean(_wrap_deg(theta[ok] - model_theta[ok])))
         y = y.copy()
         y[proc.m.idx["delta"]] += shift
@@ -483,8 +500,9 @@ class _KalmanBase(Estimator):
         self.layout_ = tuple(int(b) for b in problem.layout)
         self.dt_ = float(problem.dt)
         self.q_, self.p0_, self.r_ = arrays["q"], arrays["p0"], arrays["r"]
+        self.currents_ = rows_of_channels(self.filter_model_, problem.channels)
         self.observability_ = analyse(self.filter_model_, self.layout_, dt=self.dt_, substeps=self.substeps,
-                                      pmu_tf=self.pmu_tf, r_std=self.r_)
+                                      pmu_tf=self.pmu_tf, r_std=self.r_, currents=self.currents_)
         self._outputs_map(problem)
 
 
@@ -500,7 +518,7 @@ class EKF(_KalmanBase):
     name = "ekf"
 
     def _new_filter(self, proc):
-        kf = make_ekf(proc.n, 3 * len(proc.cols))
+        kf = make_ekf(proc.n, proc.n_meas)
         return kf
 
     def _predict(self, st, proc, t0, t1):
@@ -539,7 +557,7 @@ class EKF(_KalmanBase):
             return y, P, consistency, disturbed
         H, hx = H_all[keep], h_all[keep]
         kf.x, kf.P = y.copy(), P.copy()
-        theta_rows = (keep % 3) == 1
+        theta_rows = ((keep % 3) == 1) & (keep < proc.m3)
 
         def residual(a, b):
             r = np.asarray(a) - np.asarray(b)
@@ -577,8 +595,8 @@ class UKF(_KalmanBase):
         ]
 
     def _new_filter(self, proc):
-        m = 3 * len(proc.cols)
-        mask = {"theta": np.arange(m) % 3 == 1}  # which residual entries are angles (set per update)
+        m = proc.n_meas
+        mask = {"theta": (np.arange(m) % 3 == 1) & (np.arange(m) < proc.m3)}  # the angles (set per update)
 
         def residual(a, b):
             r = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
@@ -602,12 +620,12 @@ class UKF(_KalmanBase):
         kf.x, kf.P = st["y"].copy(), st["P"].copy()
         if st["k"] == 0:  # no predict yet: sigma points around the prior
             kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
-        kf.theta_mask["theta"] = (keep % 3) == 1
+        kf.theta_mask["theta"] = ((keep % 3) == 1) & (keep < proc.m3)
         r2 = self.r_**2
         sig_h = yield (proc, "measure", kf.sigmas_f, t)  # measured once: the update below reuses them
         measure = lambda s: sig_h  # noqa: E731  (the update measures these same sigma points)
         if st["handling"] and st["k"] > 0:
-            nu, S = self._innovation(kf, sig_h[:, keep], z, keep, r2)
+            nu, S = self._innovation(kf, sig_h[:, keep], z, keep, r2, proc.m3)
             d2 = nis(nu, S)
             if self._is_disturbed(st, d2, keep.size):  # a fault the model does not know of: predict only
                 return kf.x.copy(), kf.P + self._q_disturbance(), d2, True
@@ -618,11 +636,11 @@ class UKF(_KalmanBase):
         return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S), False
 
     @staticmethod
-    def _innovation(kf, sig_h, z, keep, r2):
+    def _innovation(kf, sig_h, z, keep, r2, m3):
         """The innovation nu and its covariance S of the channels ``keep`` (their measured sigma
-        points ``sig_h``), before the update."""
+        points ``sig_h``), before the update; the first ``m3`` channels are V, theta, f triples."""
         zp, S = kf._ut(sig_h, kf.Wm, kf.Wc, np.diag(r2[keep]))
         nu = np.asarray(z[keep], dtype=float) - zp
-        theta = (keep % 3) == 1
+        theta = ((keep % 3) == 1) & (keep < m3)
         nu[theta] = _wrap_deg(nu[theta])
         return nu, S

@@ -62,18 +62,19 @@ def misspecified_model(model: GridModel, error: float, seed: int) -> GridModel:
 
 
 def analyse(model: GridModel, layout, *, dt: float = 0.02, substeps: int = 2, pmu_tf: float = 0.05,
-            r_std=None, horizon_s: float = 1.0) -> dict:
-    """Rank, condition number and verdict of the layout's observability; see the module docstring."""
+            r_std=None, horizon_s: float = 1.0, currents=()) -> dict:
+    """Rank, condition number and verdict of the layout's observability; see the module docstring.
+    ``currents``: the PMUs' current channels' ``(bus, branch, end)``, as :class:`GridProcess` takes them."""
 
-    proc = GridProcess(model, layout, dt, substeps, pmu_tf)
+    proc = GridProcess(model, layout, dt, substeps, pmu_tf, currents=currents)
     y = proc.y0()
     n = proc.n
-    m = 3 * len(proc.cols)
+    m = proc.n_meas
     F = proc.transition(y, 0.0, dt)
     H = proc.jacobian_measure(y, 0.0)
     scale = np.array([P0_BASE[k] for k in proc.kinds()])
     if r_std is None:
-        r_std = np.array([R_FLOOR[("V", "theta", "f")[j % 3]] for j in range(m)])
+        r_std = np.array([R_FLOOR[("V", "theta", "f")[j % 3] if j < proc.m3 else "Ire"] for j in range(m)])
     Fs = F * scale[None, :] / scale[:, None]  # D^-1 F D
     Hs = H * scale[None, :] / np.asarray(r_std)[:, None]
     N = max(1, int(round(horizon_s / dt)))

@@ -68,6 +68,51 @@ def check_data() -> CheckData:
     return CheckData(problem, part(0, 6), part(6, 8), part(8, 10))
 
 
+@functools.lru_cache(maxsize=1)
+def check_data_with_currents() -> CheckData:
+    """:func:`check_data` with the ``vtfi`` channel set: besides V, theta, f of buses 16 and 39, the
+    current phasor (Re, Im) of every branch terminal at those buses, noise-free (what
+    :func:`check_current_channels` fits and runs on)."""
+    from dsebench.grid_models.currents import branches_at, current_channel_names, terminal_currents_of
+    from dsebench.grid_models.dynamics import Fault
+    from dsebench.grid_models.simulate import Scenario
+
+    base = check_data()
+    model = base.problem.grid
+    rng = np.random.default_rng(0)  # the scenarios of check_data, drawn again
+    lines = ["16-17", "4-5", "26-27", "21-22", "2-3", "6-7", "13-14", "17-18", "23-24", "28-29"]
+    scen = [Scenario(fault=Fault(branch=ln, location=float(rng.uniform(0.1, 0.9))), t_fault=0.4,
+                     t_clear=0.4 + float(rng.uniform(0.03, 0.1))) for ln in lines]
+    rows = branches_at(model, base.problem.layout)
+    parts = [base.train, base.val, base.test]
+    X = np.concatenate([p.X for p in parts])
+    t = np.arange(X.shape[1]) * base.problem.dt
+    zi = terminal_currents_of(model, scen, t, X, base.problem.variables, rows)
+    problem = Problem(base.problem.layout, base.problem.channels + tuple(current_channel_names(rows)),
+                      base.problem.variables, base.problem.units, base.problem.dt, grid=model)
+    out, start = [], 0
+    for p in parts:
+        n = len(p.X)
+        out.append(Trajectories(np.concatenate([p.Z, zi[start:start + n]], axis=2), p.X, p.events))
+        start += n
+    return CheckData(problem, *out)
+
+
+def check_current_channels(est: Estimator, data: CheckData | None = None) -> None:
+    """An estimator offered the PMUs' current channels (``channels = "vtfi"``) fits on them and gives
+    finite estimates of every variable, the streaming loop equal to the batch."""
+    data = data or check_data_with_currents()
+    fitted = _fit(est.clone() if hasattr(est, "clone") else est, data)
+    X_hat = fitted.estimate_many(data.test.Z, data.test.events)
+    assert X_hat.shape == data.test.X.shape, f"{type(est).__name__}: estimates of shape {X_hat.shape} with currents"
+    assert np.isfinite(X_hat).all(), f"{type(est).__name__}: non-finite estimates with the current channels"
+    state = fitted.init_state(data.test.events[0] if data.test.events else None)
+    for k, z in enumerate(data.test.Z[0][:5]):
+        state, x = fitted.step(state, z)
+        np.testing.assert_allclose(x, X_hat[0, k], rtol=1e-6, atol=1e-9,
+                                   err_msg=f"{type(est).__name__}: step differs from the batch with currents")
+
+
 def _fit(est: Estimator, data: CheckData, seed: int = 0) -> Estimator:
     return est.clone().fit(data.problem, data.train, data.val, seed=seed)
 

@@ -53,6 +53,17 @@ import numpy as np
 from .errors import DsebenchError
 
 CHANNELS = ("V", "theta", "f")
+#: the current channels' kinds (the ``vtfi`` set): the real and imaginary parts of a branch terminal's
+#: current phasor, p.u. on the system base (:mod:`dsebench.grid_models.currents`)
+CURRENT_KINDS = ("Ire", "Iim")
+#: what a PMU reports, by the name a suite gives (the ``channels`` sweep key): the bus voltage's
+#: magnitude, angle and frequency at every PMU bus; and those plus the current phasor of every
+#: branch terminal at the PMU bus (a substation PMU's current channels)
+CHANNEL_SETS = {"vtf": "V, theta, f", "vtfi": "V, theta, f and the branch currents at the PMU bus"}
+DEFAULT_CHANNELS = "vtf"
+#: a current channel meets the 1 % TVE bound from 10 % of its rating up (IEEE C37.118.1): below
+#: this magnitude (p.u., system base) its error is that of a current of this magnitude
+I_MIN_PU = 0.1
 
 C37_118 = "c37.118"
 ERROR_MODELS = (C37_118,)
@@ -79,28 +90,41 @@ def channel_names(buses) -> list[str]:
     return [f"{ch}_{int(b):02d}" for b in buses for ch in CHANNELS]
 
 
+def check_channels(value, where: str = "channels") -> str:
+    """A channel set's name (:data:`CHANNEL_SETS`), or DsebenchError naming the allowed ones."""
+    if not isinstance(value, str) or value not in CHANNEL_SETS:
+        allowed = ", ".join(f"{k!r} ({v})" for k, v in CHANNEL_SETS.items())
+        raise DsebenchError(f"{where}: {value!r} is not a PMU channel set (allowed: {allowed})")
+    return value
+
+
 def _channel_kind(name: str) -> str:
     kind = str(name).split("_", 1)[0]
-    if kind not in CHANNELS:
-        raise DsebenchError(f"channel {name!r} is not a PMU channel (V_.., theta_.. or f_..)")
+    if kind not in CHANNELS and kind not in CURRENT_KINDS:
+        raise DsebenchError(f"channel {name!r} is not a PMU channel (V_.., theta_.., f_.., Ire_.. or Iim_..)")
     return kind
 
 
-def c37_118_sigma(channels, f_nominal_hz: float = 60.0, v=1.0) -> np.ndarray:
+def c37_118_sigma(channels, f_nominal_hz: float = 60.0, v=1.0, i=0.0) -> np.ndarray:
     """Standard deviation of the IEEE C37.118.1 error model for each channel name.
 
-    ``channels`` are names such as ``"V_16"``, ``"theta_16"``, ``"f_16"``. V: ``eps * |v|``
-    p.u. (``v`` the magnitude, a scalar or an array broadcasting against the channels);
-    theta: ``eps`` rad in degrees; f: ``(0.005 / 3) / f_nominal_hz`` p.u. of nominal
-    frequency; ``eps = 0.01 / (3 sqrt 2)``. Non-V channels ignore ``v``.
+    ``channels`` are names such as ``"V_16"``, ``"theta_16"``, ``"f_16"``, ``"Ire_16_16-17"``.
+    V: ``eps * |v|`` p.u. (``v`` the magnitude, a scalar or an array broadcasting against the
+    channels); theta: ``eps`` rad in degrees; f: ``(0.005 / 3) / f_nominal_hz`` p.u. of nominal
+    frequency; a current component (Ire, Iim): ``eps * max(|i|, I_MIN_PU)`` p.u. (``i`` the
+    terminal current's magnitude, broadcasting as ``v``); ``eps = 0.01 / (3 sqrt 2)``. Other
+    channels ignore ``v`` and ``i``.
     """
     if not f_nominal_hz > 0:
         raise DsebenchError(f"nominal frequency {f_nominal_hz} Hz must be > 0")
     kinds = [_channel_kind(c) for c in channels]
-    fixed = {"V": 0.0, "theta": math.degrees(C37_EPS), "f": C37_FE_LIMIT_HZ / 3.0 / f_nominal_hz}
+    fixed = {"V": 0.0, "theta": math.degrees(C37_EPS), "f": C37_FE_LIMIT_HZ / 3.0 / f_nominal_hz,
+             "Ire": 0.0, "Iim": 0.0}
     base = np.array([fixed[k] for k in kinds], dtype=np.float64)
     is_v = np.array([k == "V" for k in kinds], dtype=bool)
-    return np.where(is_v, C37_EPS * np.abs(np.asarray(v, dtype=np.float64)), base)
+    is_i = np.array([k in CURRENT_KINDS for k in kinds], dtype=bool)
+    out = np.where(is_v, C37_EPS * np.abs(np.asarray(v, dtype=np.float64)), base)
+    return np.where(is_i, C37_EPS * np.maximum(np.abs(np.asarray(i, dtype=np.float64)), I_MIN_PU), out)
 
 
 def parse_noise(value) -> tuple[float, str | None]:

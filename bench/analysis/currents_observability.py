@@ -10,8 +10,9 @@ sigma, a current below 0.1 p.u. measured as well as one of 0.1 p.u.).
 The dead states and identical twins are taken out as ``observability.analyse`` takes them out.
 
 This answers the DAE issue's condition ("if it needs branch currents at the PMU buses to be
-observable"); the PMU channel that would feed them to the estimators is not built yet
-(docs/kalman.md, "Observability and failures").
+observable"); the PMU channel that feeds them to the estimators came after it
+(``channels = "vtfi"``, rectangular channels; ``observability.analyse(..., currents=...)`` gives
+the same analysis for them: docs/kalman.md, "Observability and failures").
 
     python bench/analysis/currents_observability.py [--case ieee39] [--layouts A1,A4,A5,A6,A7,A8]
 """

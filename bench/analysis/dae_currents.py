@@ -18,9 +18,10 @@ scenarios and the same V, theta, f measurements:
   above 5 sigma after the frame's update leaves that channel out of another solve, for up to
   ``--rounds`` rounds, default 1).
 
-The second form is a subclass in this script (``CurrentDAE``), not a channel of the harness: the
-PMU channel option that would offer currents to every estimator is not built (docs/kalman.md,
-"Observability and failures"). With every current NaN it reproduces the first form bit for bit
+The second form is a subclass in this script (``CurrentDAE``), the polar channels of this
+experiment with no weights on them; the harness's channel option (``channels = "vtfi"``, rectangular
+channels, Huber-weighted in the DAE estimator) came after it (docs/kalman.md, "Observability and
+failures"). With every current NaN it reproduces the first form bit for bit
 (checked on the first three scenarios of each run).
 
     python bench/analysis/dae_currents.py [--layouts A4,A8] [--scenarios 12] [--rounds 1]
@@ -95,11 +96,11 @@ class CurrentDAE(DAE):
         f, t = self.i_pos_[:, 0], self.i_pos_[:, 1]
         return self.i_coef_[:, 0] * v[f] + self.i_coef_[:, 1] * v[t]
 
-    def _pmu_h(self, proc, y, v):
+    def _pmu_h(self, proc, y, v, seg):
         i = self._currents(v)
         h_i = np.empty(2 * len(i))
         h_i[0::2], h_i[1::2] = np.abs(i), np.angle(i, deg=True)
-        return np.concatenate([super()._pmu_h(proc, y, v), h_i])
+        return np.concatenate([super()._pmu_h(proc, y, v, seg), h_i])
 
     def residuals(self, st, proc, s, z, keep, t):
         r, g = super().residuals(st, proc, s, z, keep, t)  # wraps the theta rows (keep % 3 == 1 below 3k)
@@ -107,7 +108,7 @@ class CurrentDAE(DAE):
         kv = keep < self.m3_
         # the base wrapped keep % 3 == 1 everywhere: undo that on the current rows, wrap their angles
         n, nb = proc.n, self.filter_model_.n_bus
-        h = self._pmu_h(proc, s[:n], s[n:n + nb] + 1j * s[n + nb:])[keep]
+        h = self._pmu_h(proc, s[:n], s[n:n + nb] + 1j * s[n + nb:], proc.segment_before(t))[keep]
         r_pmu = z[keep] - h
         r_pmu[kv & ((keep % 3) == 1)] = _wrap_deg(r_pmu[kv & ((keep % 3) == 1)])
         ang = ~kv & (((keep - self.m3_) % 2) == 1)
@@ -115,9 +116,9 @@ class CurrentDAE(DAE):
         r[:mp] = r_pmu
         return r, g
 
-    def _pmu_triplets(self, proc, v, keep):
+    def _pmu_triplets(self, proc, v, keep, seg):
         kv = keep[keep < self.m3_]
-        rows, cols, vals = super()._pmu_triplets(proc, v, kv)  # rows numbered 0..len(kv)-1, as keep's head
+        rows, cols, vals = super()._pmu_triplets(proc, v, kv, seg)  # rows numbered 0..len(kv)-1, as keep's head
         n, nb = proc.n, self.filter_model_.n_bus
         i = self._currents(v)
         a2 = np.maximum(np.abs(i) ** 2, 1e-300)
