@@ -153,7 +153,7 @@ class DAE(_KalmanBase):
     """Robust iterated EKF on the DAE model, the bus voltages as states (see the module docstring).
 
     Hyperparameters: those of :class:`dsebench.estimators.kalman.EKF` but ``disturbance_handling``
-    (``model_error``, ``model_seed``, ``substeps``, ``q_scale``, ``pmu_tf``), plus ``q_g`` (the
+    (``model_error``, ``model_seed``, ``substeps``, ``q_scale``, ``pmu_tf``, ``current_error``), plus ``q_g`` (the
     current balance's noise, a fraction of each bus's current scale), ``huber_c`` (the robust
     constant, in standard deviations), ``iterations`` (Gauss-Newton steps per frame),
     ``v_prior`` (the spread of the bus voltages' prediction, p.u.) and ``hold_voltages`` (predict the
@@ -163,7 +163,7 @@ class DAE(_KalmanBase):
     name = "dae"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
-                 huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True):
+                 huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -176,6 +176,7 @@ class DAE(_KalmanBase):
         self.iterations = iterations
         self.v_prior = v_prior
         self.hold_voltages = hold_voltages
+        self.current_error = current_error
 
     def _rules(self):
         return self._model_rules() + [

@@ -150,13 +150,14 @@ class _KalmanBase(Estimator):
     needs = frozenset({GRID_MODEL})  # training data, when given, only set the typical signal spread in R
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05,
-                 disturbance_handling=True):
+                 disturbance_handling=True, current_error=0.02):
         self.model_error = model_error
         self.model_seed = model_seed
         self.substeps = substeps
         self.q_scale = q_scale
         self.pmu_tf = pmu_tf
         self.disturbance_handling = disturbance_handling
+        self.current_error = current_error
 
     def _rules(self):
         return self._model_rules() + [
@@ -171,6 +172,7 @@ class _KalmanBase(Estimator):
             ("substeps", in_range(self.substeps, 1, integer=True), "an integer >= 1"),
             ("q_scale", in_range(self.q_scale, 0, low_open=True), "a number > 0"),
             ("pmu_tf", in_range(self.pmu_tf, 0, low_open=True), "a time constant > 0 [s]"),
+            ("current_error", in_range(self.current_error, 0), "a number >= 0 (a fraction of the terminal current)"),
         ]
 
     def check_params(self):
@@ -193,10 +195,25 @@ class _KalmanBase(Estimator):
         self.p0_ = np.array([P0_BASE[k] for k in kinds]) * inflate
         s_ref = self._signal_spread(problem, train, proc)
         floor = np.array([R_FLOOR[c.split("_")[0]] for c in problem.channels])
-        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2 + self._error_model_sigma(problem, proc) ** 2)
+        self.r_ = np.sqrt((problem.noise_alpha * s_ref) ** 2 + floor**2 + self._error_model_sigma(problem, proc) ** 2
+                          + self._current_model_sigma(problem, proc) ** 2)
         self.observability_ = analyse(m, layout, dt=self.dt_, substeps=self.substeps, pmu_tf=self.pmu_tf,
                                       r_std=self.r_, currents=self.currents_)
         self._outputs_map(problem)
+
+    def _current_model_sigma(self, problem, proc):
+        """The current channels' error from the filter's own branch model (0 on the other channels):
+        ``current_error`` times each terminal's current at the design operating point (at least
+        I_MIN_PU). A two-port off by a fraction misstates its current by as much, where the PMU's
+        own error is 0.24 %; without this term the currents of a grid 5 % off its model read as
+        20-sigma innovations every frame, and the divergence watch stops the filter."""
+        out = np.zeros(problem.n_channels)
+        if proc.currents:
+            from dsebench.grid_models.pmu import I_MIN_PU
+
+            i0 = np.maximum(np.abs(proc.y_cur[id(proc.ctx[0])] @ proc.op.v0), I_MIN_PU)
+            out[proc.m3::2] = out[proc.m3 + 1::2] = float(self.current_error) * i0
+        return out
 
     @staticmethod
     def _error_model_sigma(problem, proc):
@@ -512,7 +529,9 @@ class EKF(_KalmanBase):
     Hyperparameters: ``model_error`` (fraction by which inertias, reactances and loads of the
     filter's model are perturbed further, seeded by ``model_seed``; 0 = the design model as
     given), ``substeps`` (RK4 steps per frame), ``q_scale``, ``pmu_tf`` (the PMU frequency
-    filter, s), ``disturbance_handling`` (the rules above for a fault the filter is not told of).
+    filter, s), ``disturbance_handling`` (the rules above for a fault the filter is not told of),
+    ``current_error`` (the current channels' model error in R, a fraction of each terminal's
+    operating-point current; only with ``channels = "vtfi"``).
     """
 
     name = "ekf"
@@ -578,11 +597,11 @@ class UKF(_KalmanBase):
     name = "ukf"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=1, q_scale=1.0, pmu_tf=0.05,
-                 disturbance_handling=True, alpha=1e-3, beta=2.0, kappa=0.0):
+                 disturbance_handling=True, current_error=0.02, alpha=1e-3, beta=2.0, kappa=0.0):
         # one RK4 step per 20 ms frame is stable for this model (|h lambda| <= 1.7) and, propagating
         # 2n + 1 sigma points, halves the UKF's cost at no loss of accuracy (bench/perf/kalman.py);
         # the EKF keeps two: its linearisation diverged on a one-step process in tests
-        super().__init__(model_error, model_seed, substeps, q_scale, pmu_tf, disturbance_handling)
+        super().__init__(model_error, model_seed, substeps, q_scale, pmu_tf, disturbance_handling, current_error)
         self.alpha = alpha
         self.beta = beta
         self.kappa = kappa

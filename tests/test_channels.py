@@ -151,3 +151,24 @@ def test_with_the_exact_model_the_currents_make_the_estimate_better():
         X_hat = DAE().fit(prob).run_streams(z, d.test.events).X
         err[name] = summary(d.test.X, X_hat, problem.variables, kinds)["l2rel"]
     assert err["vtfi"] < 0.93 * err["vtf"], err  # 0.162 against 0.186 here (2 PMUs, 2 scenarios)
+
+
+def test_the_currents_suite_pairs_every_estimator_with_and_without_currents():
+    from dsebench.bench.runner import select
+
+    cells = load_suite("currents").cells()
+    with_i = select(cells, "channels=vtfi")
+    assert len(with_i) == len(cells) // 2 and {c.channels for c in with_i} == {"vtfi"}
+    labels = {c.identity()["estimator"] for c in cells}
+    assert {"DAE", "DAE +I", "EKF", "EKF +I", "Linear", "Linear +I"} <= labels
+    vtf = next(c for c in cells if c.channels == "vtf")
+    # a V, theta, f cell's fit key is what it was before the axis existed (no "channels" in its payload)
+    import dataclasses
+    import hashlib
+    import json
+
+    before = json.dumps({"estimator": vtf.estimator.key(), "dataset": "h", "layout": vtf.layout, "noise": vtf.noise,
+                         "noise_model": vtf.noise_model, "dropout": vtf.dropout, "seed": vtf.seed, "code": "c"},
+                        sort_keys=True)
+    assert vtf.fit_key("h", "c") == hashlib.sha256(before.encode()).hexdigest()[:20]
+    assert vtf.fit_key("h", "c") != dataclasses.replace(vtf, channels="vtfi").fit_key("h", "c")

@@ -139,7 +139,8 @@ def test_contract():
 
 
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
-                                          ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes")])
+                                          ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
+                                          ("current_error", -0.01)])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)
