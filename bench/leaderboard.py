@@ -795,7 +795,8 @@ def _footer(df, command, rebuilt_by) -> list[str]:
     if "env_commit" in df.columns and df["env_commit"].nunique() > 1:  # rows added to a board by a later run
         commit = "Cells from commits " + "; ".join(
             f"`{c}`{' (dirty)' if part['env_dirty'].astype(bool).any() else ''}: {', '.join(_est_order(part))}"
-            for c, part in df.groupby("env_commit", sort=False))
+            # the commit with the most cells first, then by hash: the same order whatever the rows' order
+            for c, part in sorted(df.groupby("env_commit"), key=lambda kv: (-len(kv[1]), kv[0])))
     return ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
             f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
             f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"

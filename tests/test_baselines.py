@@ -261,6 +261,9 @@ def test_a_board_with_rows_from_two_commits_names_both():
     df.loc[df["estimator_name"] == "linear", "env_commit"] = "bbb"
     footer = render(df, "t", "dsebench run t").split("---")[-1]
     assert "Cells from commits `aaa`: SHRED, EKF, SVD floor (η = 0.99); `bbb`: Linear" in footer
+    # the commits in the same order whatever the rows' order: the one with the most cells first
+    flipped = render(df.iloc[::-1].reset_index(drop=True), "t", "dsebench run t").split("---")[-1]
+    assert flipped.index("`aaa`") < flipped.index("`bbb`")
 
 
 def test_a_rebuilt_board_lists_estimators_in_the_suites_order():
