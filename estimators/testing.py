@@ -37,20 +37,28 @@ class CheckData:
 
 
 @functools.lru_cache(maxsize=1)
+def _check_scenarios() -> list:
+    """The 10 line faults of :func:`check_data` (at 0.4 s, cleared 30 to 100 ms later), seeded."""
+    from dsebench.grid_models.dynamics import Fault
+    from dsebench.grid_models.simulate import Scenario
+
+    rng = np.random.default_rng(0)
+    lines = ["16-17", "4-5", "26-27", "21-22", "2-3", "6-7", "13-14", "17-18", "23-24", "28-29"]
+    return [Scenario(fault=Fault(branch=ln, location=float(rng.uniform(0.1, 0.9))), t_fault=0.4,
+                     t_clear=0.4 + float(rng.uniform(0.03, 0.1))) for ln in lines]
+
+
 def check_data() -> CheckData:
     """A tiny, real problem: 10 scenarios of 2 s (fault at 0.4 s), PMUs at buses 16 and 39."""
-    from dsebench.grid_models.dynamics import Fault, GridModel
+    from dsebench.grid_models.dynamics import GridModel
     from dsebench.grid_models.io import load_case
     from dsebench.grid_models.pmu import channel_names, measure
-    from dsebench.grid_models.simulate import Scenario, simulate, variable_table
+    from dsebench.grid_models.simulate import simulate, variable_table
 
     from .events import EventInfo
 
     model = GridModel(load_case("ieee39"))
-    rng = np.random.default_rng(0)
-    lines = ["16-17", "4-5", "26-27", "21-22", "2-3", "6-7", "13-14", "17-18", "23-24", "28-29"]
-    scen = [Scenario(fault=Fault(branch=ln, location=float(rng.uniform(0.1, 0.9))), t_fault=0.4,
-                     t_clear=0.4 + float(rng.uniform(0.03, 0.1))) for ln in lines]
+    scen = _check_scenarios()
     res = simulate(model, scen, duration=2.0)
     X = res.full_state()
     vt = variable_table(model)
@@ -74,15 +82,10 @@ def check_data_with_currents() -> CheckData:
     current phasor (Re, Im) of every branch terminal at those buses, noise-free (what
     :func:`check_current_channels` fits and runs on)."""
     from dsebench.grid_models.currents import branches_at, current_channel_names, terminal_currents_of
-    from dsebench.grid_models.dynamics import Fault
-    from dsebench.grid_models.simulate import Scenario
 
     base = check_data()
     model = base.problem.grid
-    rng = np.random.default_rng(0)  # the scenarios of check_data, drawn again
-    lines = ["16-17", "4-5", "26-27", "21-22", "2-3", "6-7", "13-14", "17-18", "23-24", "28-29"]
-    scen = [Scenario(fault=Fault(branch=ln, location=float(rng.uniform(0.1, 0.9))), t_fault=0.4,
-                     t_clear=0.4 + float(rng.uniform(0.03, 0.1))) for ln in lines]
+    scen = _check_scenarios()
     rows = branches_at(model, base.problem.layout)
     parts = [base.train, base.val, base.test]
     X = np.concatenate([p.X for p in parts])

@@ -80,3 +80,23 @@ def swings_as_andes(tmp_path):
         return base
 
     return check
+
+
+@pytest.fixture
+def dae_residual_differences():
+    """``fd(est, state, proc, s, z, keep, t)``: -d r / d s of the DAE estimator's stacked residuals
+    (``est.residuals``) by central differences, the reference its analytic Jacobian is held to."""
+    import numpy as np
+
+    def fd(est, state, proc, s, z, keep, t):
+        eps = 1e-6 * (1 + np.abs(s))
+        cols = []
+        for j in range(len(s)):
+            sp, sm = s.copy(), s.copy()
+            sp[j] += eps[j]
+            sm[j] -= eps[j]
+            cols.append(-(est.residuals(state, proc, sp, z, keep, t)[0]
+                          - est.residuals(state, proc, sm, z, keep, t)[0]) / (2 * eps[j]))
+        return np.stack(cols, axis=1)
+
+    return fd

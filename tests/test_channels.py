@@ -88,7 +88,7 @@ def test_the_filters_current_rows_are_the_networks_currents_in_every_topology(mo
     assert np.abs(truth[on, j]).min() > 2 * np.abs(truth[~on & (res.t <= FAULT.t_fault), j]).max()
 
 
-def test_the_dae_current_rows_jacobian_matches_finite_differences():
+def test_the_dae_current_rows_jacobian_matches_finite_differences(dae_residual_differences):
     d = check_data_with_currents()
     est = DAE().fit(d.problem)
     state = est.init_state(EventInfo.from_scenario(FAULT, "oracle"))
@@ -102,13 +102,7 @@ def test_the_dae_current_rows_jacobian_matches_finite_differences():
     z = proc.measure(y[None], t)[0]
     keep = est._usable_channels(z)
     J = est.jacobian(state, proc, s, keep, t).toarray()
-    eps = 1e-6 * (1 + np.abs(s))
-    fd = np.empty_like(J)
-    for j in range(len(s)):
-        sp, sm = s.copy(), s.copy()
-        sp[j] += eps[j]
-        sm[j] -= eps[j]
-        fd[:, j] = -(est.residuals(state, proc, sp, z, keep, t)[0] - est.residuals(state, proc, sm, z, keep, t)[0]) / (2 * eps[j])
+    fd = dae_residual_differences(est, state, proc, s, z, keep, t)
     np.testing.assert_allclose(J, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
 
 

@@ -80,7 +80,7 @@ def test_the_faulted_buses_weights_drop_during_a_fault_it_is_not_told_of():
     assert dae["l2rel"] < ekf["l2rel"] and dae["l2rel_V"] < 0.5 < ekf["l2rel_V"], (dae["l2rel"], ekf["l2rel"])
 
 
-def test_its_jacobian_matches_finite_differences(ieee39):
+def test_its_jacobian_matches_finite_differences(ieee39, dae_residual_differences):
     """J = -dr/ds (PMU rows, the balance with ZIP loads, during a fault) against central differences."""
     model = GridModel(ieee39, load_model=(0.4, 0.3, 0.3))
     layout = (4, 16, 39)
@@ -97,13 +97,7 @@ def test_its_jacobian_matches_finite_differences(ieee39):
     z = proc.measure(y[None], t)[0]
     keep = est._usable_channels(z)
     J = est.jacobian(state, proc, s, keep, t).toarray()
-    eps = 1e-6 * (1 + np.abs(s))
-    fd = np.empty_like(J)
-    for j in range(len(s)):
-        sp, sm = s.copy(), s.copy()
-        sp[j] += eps[j]
-        sm[j] -= eps[j]
-        fd[:, j] = -(est.residuals(state, proc, sp, z, keep, t)[0] - est.residuals(state, proc, sm, z, keep, t)[0]) / (2 * eps[j])
+    fd = dae_residual_differences(est, state, proc, s, z, keep, t)
     np.testing.assert_allclose(J, fd, rtol=0, atol=1e-6 * np.abs(fd).max())
 
 
