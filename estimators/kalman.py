@@ -207,13 +207,20 @@ class _KalmanBase(Estimator):
         I_MIN_PU). A two-port off by a fraction misstates its current by as much, where the PMU's
         own error is 0.24 %; without this term the currents of a grid 5 % off its model read as
         20-sigma innovations every frame, and the divergence watch stops the filter."""
-        out = np.zeros(problem.n_channels)
-        if proc.currents:
-            from dsebench.grid_models.pmu import I_MIN_PU
+        from dsebench.grid_models.pmu import I_MIN_PU
 
-            i0 = np.maximum(np.abs(proc.y_cur[id(proc.ctx[0])] @ proc.op.v0), I_MIN_PU)
-            out[proc.m3::2] = out[proc.m3 + 1::2] = float(self.current_error) * i0
+        out = float(self.current_error) * np.maximum(self._operating_currents(problem, proc), I_MIN_PU)
+        out[:proc.m3] = 0.0
         return out
+
+    @staticmethod
+    def _operating_currents(problem, proc):
+        """|I| of each current channel's terminal at the design operating point, per channel (both
+        components of a terminal read its magnitude; 0 on the V, theta, f channels)."""
+        i = np.zeros(problem.n_channels)
+        if proc.currents:
+            i[proc.m3::2] = i[proc.m3 + 1::2] = np.abs(proc.y_cur[id(proc.ctx[0])] @ proc.op.v0)
+        return i
 
     @staticmethod
     def _error_model_sigma(problem, proc):
@@ -223,11 +230,8 @@ class _KalmanBase(Estimator):
             return np.zeros(problem.n_channels)
         from dsebench.grid_models.pmu import c37_118_sigma
 
-        i = np.zeros(problem.n_channels)
-        if proc.currents:
-            i0 = np.abs(proc.y_cur[id(proc.ctx[0])] @ proc.op.v0)
-            i[proc.m3::2] = i[proc.m3 + 1::2] = i0
-        return c37_118_sigma(problem.channels, f_nominal_hz=problem.grid.case.frequency_hz, i=i)
+        return c37_118_sigma(problem.channels, f_nominal_hz=problem.grid.case.frequency_hz,
+                             i=_KalmanBase._operating_currents(problem, proc))
 
     def _signal_spread(self, problem, train, proc):
         """Typical std of each channel over a fault trajectory (train data, else own-model faults)."""
@@ -349,7 +353,7 @@ class _KalmanBase(Estimator):
                 st["y"], st["P"], value, disturbed = yield from self._update(st, proc, z, keep, t)
                 self._track_disturbance(st, disturbed)
                 if not disturbed:  # the divergence watch judges the frames the model should explain
-                    st["nis"] = (st["nis"] + [value / keep.size])[-NIS_WINDOW:]
+                    st["nis"] = (st["nis"] + [value])[-NIS_WINDOW:]  # per channel
             st["P"] = repair_covariance(st["P"])
             why = self._diverged(st)
         except (CovarianceError, np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
@@ -414,6 +418,39 @@ class _KalmanBase(Estimator):
         sl = self.filter_model_.sl["omega"]
         q[sl] = np.maximum(q[sl], self.dt_ / (2.0 * self.filter_model_.H))
         return np.diag(q**2)
+
+    @staticmethod
+    def _test_nis(st, nu, rows, S, d2, m3):
+        """(d2, m) of the disturbance test and the divergence watch of one frame: the normalised
+        innovation squared over its m channels. ``nu`` and ``S`` are the innovation and its
+        covariance over the usable channels ``rows``, ``d2`` the NIS over all of them, returned as
+        it is (m = all of them) unless the frame has current channels (``channels = "vtfi"``, rows
+        from ``m3`` on) and the filter is disturbed or recovering: then over the V, theta, f
+        channels alone, where it has any.
+
+        Why: a current's sensitivity to the angle across a short line is 1/x (40 p.u. per radian on
+        9-39). After a fault's predict-only frames the state is some degrees off, and over all
+        channels the NIS stayed above the threshold long after the fault cleared: the filter stayed
+        "disturbed" frame after frame, predicting only, until it slipped poles (the EKF with
+        currents diverged in 8 to 13 of 68 test scenarios, `leaderboards/currents.md` before this
+        rule). The currents still detect a fault's onset (with one PMU they see a remote fault that
+        its voltage hardly does); the end of a disturbance, and the recovery, are judged on the V,
+        theta, f channels, as they are without currents, while the currents wait behind the gate
+        (:meth:`_current_gate`)."""
+        vtf = rows < m3
+        if not (st["disturbed"] or st["recovering"]) or vtf.all() or not vtf.any():
+            return d2, rows.size
+        return nis(nu[vtf], S[np.ix_(vtf, vtf)]), int(vtf.sum())
+
+    @staticmethod
+    def _current_gate(nu, s_diag, keep, m3):
+        """Which of the channels ``keep`` (innovations ``nu``, their variances ``s_diag``) to use in an
+        update after a disturbance (and in the frame that ends it): the V, theta, f channels all (they
+        are Huber-weighted while recovering), the current channels (rows from ``m3`` on) only within
+        GATE standard deviations. A current a hundred standard deviations off, even Huber-weighted,
+        pulled the angles the wrong way after a fault; the currents join the update once the state
+        is near enough for their linearisation."""
+        return (keep < m3) | (nu**2 <= GATE**2 * s_diag)
 
     @staticmethod
     def _huber_r2(r2, nu, s_diag):
@@ -555,7 +592,9 @@ class EKF(_KalmanBase):
         r2 = self.r_**2
         # over every usable channel, gated or not: divergence watch; its factor serves the gain below
         consistency, S_cho = cho_nis(res[keep], S_all)
-        disturbed = self._is_disturbed(st, consistency, keep.size)
+        d2, m = self._test_nis(st, res[keep], keep, S_all, consistency, proc.m3)
+        disturbed = self._is_disturbed(st, d2, m)
+        consistency = d2 / m  # what the divergence watch judges: per channel
         r2k = r2[keep]
         if disturbed:
             # a disturbance the model does not know of (a fault on): these measurements come from a
@@ -563,8 +602,9 @@ class EKF(_KalmanBase):
             return y, P + self._q_disturbance(), consistency, True
         if st["recovering"]:
             # just re-anchored: Huber-weighted channels in place of the gate, which would drop them all
+            # (the current channels keep the gate: _current_gate)
             r2k = self._huber_r2(r2k, res[keep], np.diag(S_all))
-            inside = np.ones(keep.size, bool)
+            inside = self._current_gate(res[keep], np.diag(S_all), keep, proc.m3)
         else:
             # innovation gate: a channel more than GATE standard deviations off its prediction is an
             # outlier for a linearised filter (it would pull the state far outside the linear range)
@@ -645,14 +685,17 @@ class UKF(_KalmanBase):
         measure = lambda s: sig_h  # noqa: E731  (the update measures these same sigma points)
         if st["handling"] and st["k"] > 0:
             nu, S = self._innovation(kf, sig_h[:, keep], z, keep, r2, proc.m3)
-            d2 = nis(nu, S)
-            if self._is_disturbed(st, d2, keep.size):  # a fault the model does not know of: predict only
-                return kf.x.copy(), kf.P + self._q_disturbance(), d2, True
+            d2, m = self._test_nis(st, nu, keep, S, nis(nu, S), proc.m3)
+            if self._is_disturbed(st, d2, m):  # a fault the model does not know of: predict only
+                return kf.x.copy(), kf.P + self._q_disturbance(), d2 / m, True
             if st["recovering"]:  # just re-anchored: Huber-weighted channels
                 r2 = r2.copy()
                 r2[keep] = self._huber_r2(r2[keep], nu, np.diag(S))
+            if (st["recovering"] or st["disturbed"]) and keep[-1] >= proc.m3:  # currents behind the gate
+                keep = keep[self._current_gate(nu, np.diag(S), keep, proc.m3)]
+                kf.theta_mask["theta"] = ((keep % 3) == 1) & (keep < proc.m3)
         kf.update_subset(z, np.diag(r2), keep, measure)
-        return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S), False
+        return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S) / keep.size, False
 
     @staticmethod
     def _innovation(kf, sig_h, z, keep, r2, m3):

@@ -166,3 +166,57 @@ def test_the_currents_suite_pairs_every_estimator_with_and_without_currents():
                         sort_keys=True)
     assert vtf.fit_key("h", "c") == hashlib.sha256(before.encode()).hexdigest()[:20]
     assert vtf.fit_key("h", "c") != dataclasses.replace(vtf, channels="vtfi").fit_key("h", "c")
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf"])
+def test_told_only_the_breakers_the_filters_keep_tracking_with_the_currents(model, name):
+    """A line fault the filter is not told of (only its breakers' opening), on a filter model 5 %
+    off the grid, PMUs at the 5 buses of A5: with the current channels the EKF and UKF stay on track,
+    as close to the truth as without them. Before the disturbance rules judged the end of a fault
+    on the V, theta, f channels alone (``_test_nis``) and held the currents behind the gate while
+    recovering (``_current_gate``), the currents' innovations kept the filter "disturbed", predicting
+    only, after the clearing, and both filters diverged here (EKF in 2 of 2 scenarios, UKF in 1)."""
+    from dsebench.bench.metrics import summary
+    from dsebench.estimators.base import Problem
+    from dsebench.grid_models.layouts import resolve_layout
+    from dsebench.grid_models.pmu import channel_names, measure
+    from dsebench.grid_models.simulate import variable_table
+
+    buses = [int(b) for b in resolve_layout("A5", model.case)]
+    scen = [Scenario(fault=Fault(branch="10-11", location=0.6), t_fault=0.4, t_clear=0.59, trip=True),
+            Scenario(fault=Fault(branch="16-17", location=0.3), t_fault=0.4, t_clear=0.55, trip=True)]
+    X = simulate(model, scen, duration=2.5).full_state()
+    vt = variable_table(model)
+    names, units, kinds = ([v[k] for v in vt] for k in ("name", "unit", "kind"))
+    Z, _ = measure(X, names, buses, PMUModel(alpha=0.0), seed=0, dataset_rate=50.0, f_nominal_hz=60.0)
+    rows = currents.branches_at(model, buses)
+    Zi = np.concatenate([Z, currents.terminal_currents_of(model, scen, np.arange(X.shape[1]) * 0.02, X, names, rows)],
+                        axis=2)
+    told = [EventInfo.from_scenario(s, "breakers", dt=0.02) for s in scen]
+    err = {}
+    for ch, z, chans in (("vtf", Z, channel_names(buses)),
+                         ("vtfi", Zi, channel_names(buses) + currents.current_channel_names(rows))):
+        problem = Problem(tuple(buses), tuple(chans), tuple(names), tuple(units), 0.02, grid=model)
+        got = make_estimator(name, model_error=0.05).fit(problem).run_streams(z, told)
+        assert got.failures == [[], []], (ch, got.failures)
+        err[ch] = summary(X, got.X, names, kinds)["l2rel"]
+    assert err["vtfi"] < 1.05 * err["vtf"], err  # EKF 15.45 against 15.41, UKF 15.23 against 15.15 here
+
+
+def test_the_disturbance_test_leaves_the_voltage_channels_decision_alone():
+    """Without current channels the test's NIS is the one over all channels, whatever the state (so
+    V, theta, f cells compute what they did); with them, over the V, theta, f channels only while the
+    filter is disturbed or recovering, over all of them otherwise."""
+    from dsebench.estimators.kalman import EKF
+    from dsebench.estimators.kalman_core import nis
+
+    rng = np.random.default_rng(1)
+    A = rng.standard_normal((8, 8))
+    S, nu, d2 = A @ A.T + 8 * np.eye(8), rng.standard_normal(8), 123.0
+    quiet, after = {"disturbed": 0, "recovering": 0}, {"disturbed": 2, "recovering": 0}
+    vtf_rows, with_i = np.arange(8), np.array([0, 1, 2, 3, 4, 5, 16, 17])  # m3 = 9: 8 V, theta, f rows
+    assert EKF._test_nis(after, nu, vtf_rows, S, d2, m3=9) == (d2, 8)
+    assert EKF._test_nis(quiet, nu, with_i, S, d2, m3=6) == (d2, 8)
+    got = EKF._test_nis({"disturbed": 0, "recovering": 3}, nu, with_i, S, d2, m3=6)
+    assert got == (pytest.approx(nis(nu[:6], S[:6, :6])), 6)
+    assert EKF._test_nis(after, nu, with_i, S, d2, m3=6)[1] == 6
