@@ -435,22 +435,22 @@ class _KalmanBase(Estimator):
         currents diverged in 8 to 13 of 68 test scenarios, `leaderboards/currents.md` before this
         rule). The currents still detect a fault's onset (with one PMU they see a remote fault that
         its voltage hardly does); the end of a disturbance, and the recovery, are judged on the V,
-        theta, f channels, as they are without currents, while the currents wait behind the gate
-        (:meth:`_current_gate`)."""
+        theta, f channels, as they are without currents, and the currents wait until the recovery is
+        over (:meth:`_recovery_channels`)."""
         vtf = rows < m3
         if not (st["disturbed"] or st["recovering"]) or vtf.all() or not vtf.any():
             return d2, rows.size
         return nis(nu[vtf], S[np.ix_(vtf, vtf)]), int(vtf.sum())
 
     @staticmethod
-    def _current_gate(nu, s_diag, keep, m3):
-        """Which of the channels ``keep`` (innovations ``nu``, their variances ``s_diag``) to use in an
-        update after a disturbance (and in the frame that ends it): the V, theta, f channels all (they
-        are Huber-weighted while recovering), the current channels (rows from ``m3`` on) only within
-        GATE standard deviations. A current a hundred standard deviations off, even Huber-weighted,
-        pulled the angles the wrong way after a fault; the currents join the update once the state
-        is near enough for their linearisation."""
-        return (keep < m3) | (nu**2 <= GATE**2 * s_diag)
+    def _recovery_channels(keep, m3):
+        """Which of the channels ``keep`` to use in an update after a disturbance (the frame that
+        ends it and the recovery frames): the V, theta, f channels, not the current channels (rows
+        from ``m3`` on), which rejoin once the recovery is over. After the predict-only frames the
+        covariance is wide, so even a current within a few standard deviations of its prediction
+        was outside its linearisation: on validation (the 5 % world, A5) the UKF given the currents
+        within 6 sigma in these frames fell off track again at the next frame, and slipped poles."""
+        return keep < m3
 
     @staticmethod
     def _huber_r2(r2, nu, s_diag):
@@ -602,13 +602,15 @@ class EKF(_KalmanBase):
             return y, P + self._q_disturbance(), consistency, True
         if st["recovering"]:
             # just re-anchored: Huber-weighted channels in place of the gate, which would drop them all
-            # (the current channels keep the gate: _current_gate)
+            # (the current channels wait: _recovery_channels)
             r2k = self._huber_r2(r2k, res[keep], np.diag(S_all))
-            inside = self._current_gate(res[keep], np.diag(S_all), keep, proc.m3)
+            inside = self._recovery_channels(keep, proc.m3)
         else:
             # innovation gate: a channel more than GATE standard deviations off its prediction is an
             # outlier for a linearised filter (it would pull the state far outside the linear range)
             inside = res[keep] ** 2 <= GATE**2 * np.diag(S_all)
+            if st["disturbed"]:  # the frame that ends a disturbance: the current channels wait too
+                inside &= self._recovery_channels(keep, proc.m3)
         if st["recovering"] or not inside.all():  # another R or fewer channels: another S
             S_all, S_cho = HPH[np.ix_(inside, inside)] + np.diag(r2k[inside]), None
         keep, r2k = keep[inside], r2k[inside]
@@ -691,8 +693,8 @@ class UKF(_KalmanBase):
             if st["recovering"]:  # just re-anchored: Huber-weighted channels
                 r2 = r2.copy()
                 r2[keep] = self._huber_r2(r2[keep], nu, np.diag(S))
-            if (st["recovering"] or st["disturbed"]) and keep[-1] >= proc.m3:  # currents behind the gate
-                keep = keep[self._current_gate(nu, np.diag(S), keep, proc.m3)]
+            if (st["recovering"] or st["disturbed"]) and keep[-1] >= proc.m3:  # the currents wait
+                keep = keep[self._recovery_channels(keep, proc.m3)]
                 kf.theta_mask["theta"] = ((keep % 3) == 1) & (keep < proc.m3)
         kf.update_subset(z, np.diag(r2), keep, measure)
         return kf.x.copy(), kf.P.copy(), nis(kf.y, kf.S) / keep.size, False

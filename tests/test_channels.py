@@ -173,8 +173,8 @@ def test_told_only_the_breakers_the_filters_keep_tracking_with_the_currents(mode
     """A line fault the filter is not told of (only its breakers' opening), on a filter model 5 %
     off the grid, PMUs at the 5 buses of A5: with the current channels the EKF and UKF stay on track,
     as close to the truth as without them. Before the disturbance rules judged the end of a fault
-    on the V, theta, f channels alone (``_test_nis``) and held the currents behind the gate while
-    recovering (``_current_gate``), the currents' innovations kept the filter "disturbed", predicting
+    on the V, theta, f channels alone (``_test_nis``) and left the currents out until the recovery
+    was over (``_recovery_channels``), the currents' innovations kept the filter "disturbed", predicting
     only, after the clearing, and both filters diverged here (EKF in 2 of 2 scenarios, UKF in 1)."""
     from dsebench.bench.metrics import summary
     from dsebench.estimators.base import Problem

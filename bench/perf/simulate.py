@@ -1,11 +1,17 @@
 """Benchmark: build the paper's 680-scenario dataset from scratch, and the integrator's accuracy.
 
-    python bench/perf/simulate.py [--scenarios 680] [--jobs 2] [--accuracy 24]
+    python bench/perf/simulate.py [--scenarios 680] [--jobs 2] [--accuracy 24] [--andes 12]
 
 Prints scenarios per second of the whole build (stable scenarios kept, and all simulated
 candidates, unstable ones included), the ratio to ANDES (3 to 5 s per 10 s scenario of this
 case on these machines: about 30 minutes for 680 on 2 cores), and the accuracy of the 5 ms
 RK4 step against a run at a 10x smaller step on scenarios drawn like the dataset's.
+
+``--andes N`` (needs the ``dsebench[andes]`` extra) measures the ratio in the same run instead of
+against the reference: the first N scenarios of the dataset just built, each simulated by ANDES (in
+its own process, as the ``andes`` world runs it: :func:`dsebench.grid_models.andes_world.run_scenario`,
+one at a time on one core) and by dsebench (one :func:`simulate` call per scenario, one core, the
+model's kernel already compiled); the seconds per scenario of each and their ratio.
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=680)
     ap.add_argument("--jobs", type=int, default=os.cpu_count())
     ap.add_argument("--accuracy", type=int, default=24, help="scenarios for the step-accuracy check (0: none)")
+    ap.add_argument("--andes", type=int, default=0, metavar="N",
+                    help="also time ANDES and dsebench on the same N scenarios, in this run (0: none)")
     args = ap.parse_args()
 
     spec = preset_spec("paper", n_scenarios=args.scenarios)
@@ -37,6 +45,8 @@ def main() -> None:
         t0 = time.perf_counter()
         ds = build_dataset(spec, os.path.join(tmp, "ds"), n_jobs=args.jobs, progress=False)
         wall = time.perf_counter() - t0
+        scenarios = ds.scenario_list()[: args.andes]
+        sim = {k: ds.manifest["spec"][k] for k in ("duration", "rate", "dt", "pmu_tf")}
     n, cand = ds.X.shape[0], ds.manifest["n_candidates"]
     print(f"dataset build: {n} stable scenarios ({cand} simulated, {cand - n} unstable skipped) "
           f"of {spec.duration:g} s in {wall:.1f} s on {args.jobs} worker(s)")
@@ -44,6 +54,8 @@ def main() -> None:
     scale = args.scenarios / 680
     print(f"  ANDES reference: ~{ANDES_SECONDS_FOR_680 * scale:.0f} s for {args.scenarios} -> "
           f"{ANDES_SECONDS_FOR_680 * scale / wall:.0f}x faster")
+    if scenarios:
+        same_scenarios(spec, scenarios, sim, wall / n * args.jobs)
 
     if not args.accuracy:
         return
@@ -72,6 +84,37 @@ def main() -> None:
     worst = int(np.argmax(np.abs(a - b).max(axis=(1, 2))))
     print(f"  the largest error is in the scenario with a {swing[worst]:.0f} degree first swing (median swing "
           f"{np.median(swing):.0f}): near the stability limit, small differences grow")
+
+
+def same_scenarios(spec, scenarios, sim, build_core_s) -> None:
+    """ANDES and dsebench on the same scenarios, one after the other on one core, in this run."""
+    from dsebench.grid_models.andes_world import andes_version, convert_case, line_index, run_scenario
+
+    case = load_case(spec.case)
+    model = GridModel(case)
+    n_frames = int(round(sim["duration"] * sim["rate"])) + 1
+    simulate(model, scenarios[:1], duration=sim["duration"], dt=sim["dt"])  # compiled, warm
+    ours, theirs, failed = [], [], 0
+    with tempfile.TemporaryDirectory() as tmp:
+        base = convert_case(case, os.path.join(tmp, "case"))
+        lines = line_index(case, base)
+        for sc in scenarios:  # alternating, so that a drift of this machine's speed hits both
+            t0 = time.perf_counter()
+            simulate(model, [sc], duration=sim["duration"], dt=sim["dt"])
+            ours.append(time.perf_counter() - t0)
+            res = run_scenario(case, base, lines, sc, sim, n_frames, work_dir=tmp)
+            theirs.append(res["seconds"])
+            failed += res["status"] != "ok"
+    t0 = time.perf_counter()
+    simulate(model, scenarios, duration=sim["duration"], dt=sim["dt"])  # as the dataset build does: batched
+    batched = (time.perf_counter() - t0) / len(scenarios)
+    a, d = float(np.median(theirs)), float(np.median(ours))
+    print(f"same {len(scenarios)} scenarios in this run, one core, s per {sim['duration']:g} s scenario: "
+          f"ANDES {andes_version()} {a:.2f} (median; its process start included; {failed} failed)")
+    print(f"  dsebench one scenario a call {d:.3f} (median) -> {a / d:.0f}x; all {len(scenarios)} in one batched "
+          f"call {batched:.3f} -> {a / batched:.0f}x")
+    print(f"  the dataset build above: {build_core_s:.3f} core-s per stable scenario (its unstable draws "
+          f"included) -> {a / build_core_s:.0f}x")
 
 
 if __name__ == "__main__":
