@@ -214,7 +214,7 @@ def test_the_disturbance_test_leaves_the_voltage_channels_decision_alone():
     A = rng.standard_normal((8, 8))
     S, nu, d2 = A @ A.T + 8 * np.eye(8), rng.standard_normal(8), 123.0
     quiet, after = {"disturbed": 0, "recovering": 0}, {"disturbed": 2, "recovering": 0}
-    vtf_rows, with_i = np.arange(8), np.array([0, 1, 2, 3, 4, 5, 16, 17])  # m3 = 9: 8 V, theta, f rows
+    vtf_rows, with_i = np.arange(8), np.array([0, 1, 2, 3, 4, 5, 16, 17])  # with m3 = 9, all 8 of vtf_rows are V, theta, f rows
     assert EKF._test_nis(after, nu, vtf_rows, S, d2, m3=9) == (d2, 8)
     assert EKF._test_nis(quiet, nu, with_i, S, d2, m3=6) == (d2, 8)
     got = EKF._test_nis({"disturbed": 0, "recovering": 3}, nu, with_i, S, d2, m3=6)

@@ -10,8 +10,10 @@ RK4 step against a run at a 10x smaller step on scenarios drawn like the dataset
 ``--andes N`` (needs the ``dsebench[andes]`` extra) measures the ratio in the same run instead of
 against the reference: the first N scenarios of the dataset just built, each simulated by ANDES (in
 its own process, as the ``andes`` world runs it: :func:`dsebench.grid_models.andes_world.run_scenario`,
-one at a time on one core) and by dsebench (one :func:`simulate` call per scenario, one core, the
-model's kernel already compiled); the seconds per scenario of each and their ratio.
+one at a time on one core) and by dsebench (one core, the model's kernel already compiled: one
+:func:`simulate` call per scenario, alternating with ANDES's, then all N in one batched call as the
+dataset build simulates them); the seconds per scenario of each and their ratios, and ANDES's
+against the build's core-seconds per stable scenario.
 """
 
 from __future__ import annotations
