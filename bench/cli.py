@@ -641,6 +641,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.command_line = _command_line(sys.argv[1:] if argv is None else argv)
     from dsebench import numerics
+    from dsebench.bench.allocator import tune_allocator
+
+    tune_allocator()  # the filters' large arrays: keep freed memory (same numbers, half the UKF's npcc step)
 
     if (bad := numerics.check_mode()) is not None:
         print(f"dsebench: error: {bad}", file=sys.stderr)

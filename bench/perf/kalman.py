@@ -3,7 +3,7 @@ latency of one stream, and throughput per scenario-frame of a cell's streams in 
 
     python bench/perf/kalman.py [--case ieee39|npcc|PATH] [--layouts A1,A5] [--filters EKF,UKF,DAE]
                                 [--frames 150] [--streams 68] [--stream-frames 100] [--profile]
-                                [--markdown FILE]
+                                [--allocator tuned|default] [--markdown FILE]
 
 (defaults on a case other than ieee39: layouts A8,A5,A4,A1, 16 streams of 50 frames)
 
@@ -22,7 +22,9 @@ kernels, the four alternating over four parts of the streams; ms per scenario-fr
 largest difference of the estimates from the numpy loop's (the code before this change).
 
 Runs on one core: BLAS threads are pinned to 1 before numpy loads. ``--profile`` prints where the
-time of our filters' steps goes (cProfile, by own time).
+time of our filters' steps goes (cProfile, by own time). ``--allocator default`` leaves glibc's
+allocator as it is; the default, ``tuned``, keeps freed memory as ``dsebench`` does
+(:mod:`dsebench.bench.allocator`): it is process-wide, so the two are compared in two runs.
 """
 
 from __future__ import annotations
@@ -223,7 +225,13 @@ def main():
                     help="scenarios of the throughput batch (0: none; default 68 on ieee39, 16 on a larger case)")
     ap.add_argument("--stream-frames", type=int, default=None, help="their frames (default 100; 50 on a larger case)")
     ap.add_argument("--markdown", help="also write the tables to this file")
+    ap.add_argument("--allocator", choices=("tuned", "default"), default="tuned",
+                    help="tuned (as dsebench runs): glibc keeps freed memory; default: glibc's defaults")
     args = ap.parse_args()
+    from dsebench.bench.allocator import allocator_note, tune_allocator
+
+    if args.allocator == "tuned":
+        tune_allocator()
     unknown = sorted(set(args.filters.split(",")) - set(filters))
     if unknown:
         ap.error(f"unknown filter {', '.join(unknown)} (allowed: {', '.join(filters)})")
@@ -234,8 +242,8 @@ def main():
     args.stream_frames = args.stream_frames or (100 if small else 50)
     lines = [f"`python bench/perf/kalman.py --case {args.case} --layouts {args.layouts} --frames {args.frames} "
              f"--baseline-frames {args.baseline_frames} --filters {args.filters} "
-             f"--streams {args.streams} --stream-frames {args.stream_frames}`, one core of {platform.machine()} "
-             f"({_cpu()}), {time.strftime('%Y-%m-%d')}.", "",
+             f"--streams {args.streams} --stream-frames {args.stream_frames} --allocator {args.allocator}`, one "
+             f"core of {platform.machine()} ({_cpu()}), {time.strftime('%Y-%m-%d')}; {allocator_note()}.", "",
              "Latency per 20 ms frame of one stream, ms (p50 / p99):", "",
              "| layout | PMUs | filter | n | kernel (numba) | numpy model | numpy / kernel | filterpy loop |",
              "|---|---|---|---|---|---|---|---|"]
