@@ -656,7 +656,8 @@ def render(df: pd.DataFrame, suite_name: str, command: str, plots: list[str] = (
     figures = [p for p in plots if p.endswith(("error-vs-pmus.png", "distribution.png"))]
     for p in figures:
         parts += [f"![{p}]({p})", ""]
-    parts += _worlds_header(df)
+    # the summary ends with its figures: what the tables below score, and where, under its own heading
+    parts += ["## Worlds, rows and scores", ""] + _worlds_header(df)
     best = dict(best_table(df))
     for title, table in metric_table(df, "l2rel", evidence):
         parts += [f"## Mean ℓ2,rel [%] ({title})", "", table, ""]

@@ -193,3 +193,36 @@ def test_a_phase_scores_only_the_variables_it_can_resolve():
     assert t[t["phase"] == "pre_fault"]["l2rel"].max() < 10
     assert t[t["phase"] == "all"]["l2rel"].tolist() == pytest.approx(
         [summary(X[i:i + 1], X_hat[i:i + 1], list("abcdef"), KINDS)["l2rel"] for i in range(3)], rel=1e-12)
+
+
+def test_the_summary_of_a_realistic_sized_board_fits_on_one_screen():
+    """Eight worlds by eight layouts (the realistic suite's size): the board's Verdict section,
+    its figures included, is at most 40 lines, and what follows it is under its own headings."""
+    from dsebench.bench.leaderboard import AXES, point_title, render
+
+    rows, columns, intervals = [], {}, {}
+    layouts = [f"A{i}" for i in range(1, 9)]
+    for w, (m, events) in enumerate([(m, e) for m in (0.0, 0.05, 0.1, 0.2) for e in ("breakers", "oracle")]):
+        for lay in layouts:
+            for e, n, v in (("Linear", "linear", 1.345), ("SDN", "sdn", 1.418)):
+                key = f"{n}-{w}-{lay}"
+                rows.append(dict(estimator=e, estimator_name=n, layout=lay, mismatch=m, events=events,
+                                 simulator="dsebench", noise=0.0, noise_model="", dropout=0.0, seed=0, status="ok",
+                                 l2rel=v, key=key, uses_grid_model=False, n_test_scenarios=68, dataset_hash="d"))
+                intervals[key] = (v - 0.1, v + 0.1)
+    df = pd.DataFrame(rows)
+    titles = {point_title(dict(zip(AXES, (r[a] for a in AXES)))) for r in rows}
+    cmp = {"SDN": {"p": 1e-4, "p_holm": 1e-4, "n": 68, "wins": 10, "losses": 58, "ratio": 1.05, "ratio_low": 1.01,
+                   "ratio_high": 1.1, "ties": 0}}
+    for t in titles:
+        for lay in layouts:
+            columns[(t, lay)] = settle(Column({"Linear": 1.345, "SDN": 1.418}, "Linear", "SDN", ["Linear"],
+                                              1e-4, versus_best=dict(cmp), n=68))
+    md = render(df, "realistic", "dsebench run realistic", plots=["realistic-error-vs-pmus.png",
+                                                                  "realistic-distribution.png"],
+                evidence=Evidence(intervals, columns, 2000, {t: 68 for t in titles})).splitlines()
+    start = md.index("## Verdict")
+    end = next(i for i in range(start + 1, len(md)) if md[i].startswith("## "))
+    assert end - start <= 40, end - start
+    assert md[end] == "## Worlds, rows and scores"
+    assert any("realistic-distribution.png" in ln for ln in md[start:end])
