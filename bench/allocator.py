@@ -34,29 +34,38 @@ TRIM_THRESHOLD = 1024**3
 _state: dict = {}
 
 
+def mallopt():
+    """glibc's ``mallopt`` as a ctypes function, or None where the C library is not glibc."""
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return fn
+
+
 def tune_allocator(mmap_threshold: int = MMAP_THRESHOLD, trim_threshold: int = TRIM_THRESHOLD) -> bool:
     """Keep freed memory in the process (glibc ``mallopt``); True where it was set. Idempotent."""
     if "done" in _state:
         return _state["done"]
-    ok = False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc
-        mallopt = None
-    if mallopt is not None:
-        mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-        # mallopt returns 1 on success; the mmap threshold first (setting it fixes glibc's
-        # otherwise sliding thresholds, which the trim threshold then overrides)
-        ok = bool(mallopt(M_MMAP_THRESHOLD, int(mmap_threshold))) and bool(mallopt(M_TRIM_THRESHOLD,
-                                                                                   int(trim_threshold)))
-    _state["done"] = ok
+    fn = mallopt()
+    # mallopt returns 1 on success; the mmap threshold first (setting it fixes glibc's otherwise
+    # sliding thresholds, which the trim threshold then overrides)
+    ok = fn is not None and bool(fn(M_MMAP_THRESHOLD, int(mmap_threshold))) and bool(
+        fn(M_TRIM_THRESHOLD, int(trim_threshold)))
+    _state.update(done=ok, mmap_threshold=int(mmap_threshold), trim_threshold=int(trim_threshold))
     return ok
 
 
+def _mib(n: int) -> str:
+    return f"{n // 1024**3} GiB" if n % 1024**3 == 0 else f"{n / 1024**2:g} MiB"
+
+
 def allocator_note() -> str:
-    """One line for results and benchmark headers: whether the allocator was tuned."""
+    """One line for results and benchmark headers: whether the allocator was tuned, and how."""
     if "done" not in _state:
         return "allocator: glibc defaults"
-    return ("allocator: glibc, freed memory kept (mmap threshold 32 MiB, trim threshold 1 GiB)" if _state["done"]
-            else "allocator: defaults (not glibc: no tuning)")
+    if not _state["done"]:
+        return "allocator: defaults (not glibc: no tuning)"
+    return (f"allocator: glibc, freed memory kept (mmap threshold {_mib(_state['mmap_threshold'])}, "
+            f"trim threshold {_mib(_state['trim_threshold'])})")

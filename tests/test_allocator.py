@@ -24,17 +24,7 @@ for cls in (EKF, UKF):
 """
 
 
-def _glibc() -> bool:
-    import ctypes
-    import ctypes.util
-
-    try:
-        return hasattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), "mallopt")
-    except OSError:
-        return False
-
-
-@pytest.mark.skipif(not _glibc(), reason="glibc's mallopt only")
+@pytest.mark.skipif(allocator.mallopt() is None, reason="glibc's mallopt only")
 def test_the_tuned_allocator_gives_the_same_estimates_bit_for_bit(tmp_path):
     from pathlib import Path
 
