@@ -88,8 +88,8 @@ from .dataset import Dataset, case_fingerprint
 from .errors import DsebenchError
 from .io.loader import load_case
 from .simulate import Scenario, variable_table
-from .storage import (StoreCorrupt, atomic_write, built_manifest, keyed_chunks, progress_bar, read_verified,
-                      run_pool, save_npy, sha256_file)
+from .storage import (StoreCorrupt, atomic_write, build_lock, built_manifest, keyed_chunks, progress_bar,
+                      read_verified, run_pool, save_npy, sha256_file)
 from .worlds import world_provenance
 
 FORMAT = "dsebench-andes-world/1"
@@ -547,7 +547,12 @@ def build_andes_world(ds: Dataset, *, split: str = "test", n_jobs: int | None = 
     else:
         split_name = split
     out = andes_world_dir(ds, split_name)
-    key = andes_world_key(ds, split_name, version)
+    with build_lock(out):  # one process at a time builds it; another waits, then loads it
+        return _build_andes_world(ds, out, andes_world_key(ds, split_name, version), version, split_name, index,
+                                  n_jobs, progress)
+
+
+def _build_andes_world(ds, out, key, version, split_name, index, n_jobs, progress) -> AndesWorld:
     if built_manifest(out).get("key") == key:
         try:
             return load_andes_world(out)

@@ -43,7 +43,7 @@ from .io.loader import load_case, resolve_case
 from .pmu import PMUModel, measure
 from .powerflow import PowerFlowError
 from .simulate import Scenario, simulate, variable_table
-from .storage import (Chunks, StoreCorrupt, atomic_write, progress_bar, read_verified, save_npy,
+from .storage import (Chunks, StoreCorrupt, atomic_write, build_lock, progress_bar, read_verified, save_npy,
                       sha256_file)
 
 #: Bump when the simulator or the drawing of scenarios changes what a build produces.
@@ -204,9 +204,17 @@ def _simulate_chunk(spec: DatasetSpec, configs, start: int, stop: int):
 
 def build_dataset(spec: DatasetSpec, out_dir=None, *, preset: str | None = None, n_jobs: int | None = None,
                   chunk_size: int = 96, progress: bool = True) -> "Dataset":
-    """Build (or reuse) the dataset of ``spec`` in ``out_dir``; return it loaded."""
+    """Build (or reuse) the dataset of ``spec`` in ``out_dir``; return it loaded.
+
+    One process at a time builds a dataset (:func:`.storage.build_lock`): another that needs it
+    waits, then loads what the first built."""
     spec.validate()
     out = Path(out_dir) if out_dir is not None else default_dir(spec, preset)
+    with build_lock(out):
+        return _build_dataset(spec, out, n_jobs, chunk_size, progress)
+
+
+def _build_dataset(spec: DatasetSpec, out: Path, n_jobs, chunk_size: int, progress: bool) -> "Dataset":
     key = spec_key(spec)
     manifest_path = out / "manifest.json"
     if manifest_path.exists():

@@ -7,7 +7,10 @@ dataset (:mod:`.dataset`), the mismatch worlds (:mod:`.worlds`) and the ANDES wo
 - manifests and file hashes: a directory whose ``manifest.json``, written last, lists the
   sha256 of every file, read back verified;
 - the chunk cache of an interrupted build (finished batches, each with its sha256, under a key
-  stamp) and the pool runner that keeps every finished result before it raises.
+  stamp) and the pool runner that keeps every finished result before it raises;
+- the build lock: one process at a time builds a given directory (two runs that need one world
+  would otherwise write into one ``chunks/`` folder, and the first to finish removes it under the
+  other).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import os
 import shutil
 import tempfile
 from concurrent.futures import FIRST_COMPLETED, wait
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -183,3 +187,30 @@ def keyed_chunks(out: Path, key: str) -> Chunks:
     if not stamp.exists():
         atomic_write(stamp, lambda p: Path(p).write_text(key))
     return chunks
+
+
+# ---- the build lock ------------------------------------------------------------------------------
+@contextmanager
+def build_lock(out):
+    """Hold the exclusive lock on building the directory ``out`` (a dataset, a world) while the block
+    runs; another process that asks for it waits until it is released, then finds the directory
+    built and loads it instead of building it again.
+
+    The lock is ``flock`` on a file beside ``out`` (``.NAME.lock`` in its parent, never inside: a
+    manifest lists the directory's own files), released by the kernel when the process ends, so a
+    killed build leaves no stale lock. Where the platform has no ``flock`` (not POSIX) it locks
+    nothing.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock (dsebench's machines are Linux)
+        yield
+        return
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.parent / f".{out.name}.lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)

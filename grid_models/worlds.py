@@ -51,8 +51,8 @@ from .errors import DsebenchError
 from .io.loader import load_case
 from .perturb import apply_factors, check_mismatch, draw_factors, grid_model_for, world_grid
 from .simulate import Scenario, simulate, variable_table
-from .storage import (StoreCorrupt, atomic_write, built_manifest, keyed_chunks, progress_bar, read_verified,
-                      run_pool, save_npy, sha256_file)
+from .storage import (StoreCorrupt, atomic_write, build_lock, built_manifest, keyed_chunks, progress_bar,
+                      read_verified, run_pool, save_npy, sha256_file)
 
 FORMAT = "dsebench-world/1"
 #: Bump when the drawing of grids or the simulation of a world changes what a build produces.
@@ -186,9 +186,16 @@ def world_key(ds: Dataset, mismatch: float, seed: int, split: str) -> str:
 
 def build_world(ds: Dataset, mismatch: float, *, seed: int = 0, split: str = "test", n_jobs: int | None = None,
                 progress: bool = False) -> World:
-    """Build (or reuse) the mismatch world of ``split`` at level ``mismatch`` under ``ds.path/worlds``; return it."""
+    """Build (or reuse) the mismatch world of ``split`` at level ``mismatch`` under ``ds.path/worlds``; return it.
+
+    One process at a time builds a world (:func:`.storage.build_lock`): another that needs it waits,
+    then loads what the first built."""
     m = check_mismatch(mismatch)
-    seed = int(seed)
+    with build_lock(world_dir(ds, m, int(seed), split)):
+        return _build_world(ds, m, int(seed), split, n_jobs, progress)
+
+
+def _build_world(ds: Dataset, m: float, seed: int, split: str, n_jobs, progress) -> World:
     index = ds.split_index(split)
     out = world_dir(ds, m, seed, split)
     key = world_key(ds, m, seed, split)

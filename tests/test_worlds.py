@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import time
 
 import numpy as np
 import pytest
@@ -217,3 +218,44 @@ def test_other_seed_other_world_in_parallel(small, world):
     assert not np.array_equal(w1.X, world.X)
     # built in worker processes, reproduced here bit for bit
     assert np.array_equal(w1.resimulate(0, small), np.asarray(w1.X[0]))
+
+
+def _build_in_child(ds, mismatch, out_q):
+    try:
+        w = build_world(ds, mismatch, seed=0, n_jobs=1)
+        out_q.put(("ok", w.world_hash))
+    except BaseException as exc:  # the race's symptom was a FileNotFoundError in the second build
+        out_q.put(("error", f"{type(exc).__name__}: {exc}"))
+
+
+def test_two_runs_that_need_one_world_build_it_once(small, tmp_path, monkeypatch):
+    """Two processes that need one world at once (two `dsebench run --only` pieces): the second
+    waits for the first's build and loads it. Without the build lock both simulated every scenario
+    into one chunks/ folder, and the first to finish removed it under the other."""
+    import multiprocessing as mp
+    import os
+
+    log = tmp_path / "simulated.txt"
+    real = worlds._world_scenario
+
+    def slow_and_logged(*args):
+        with open(log, "a") as fh:  # one short append per call: atomic between processes
+            fh.write(f"{os.getpid()} {args[3]}\n")
+        time.sleep(0.5)  # long enough for the other process to reach the build meanwhile
+        return real(*args)
+
+    monkeypatch.setattr(worlds, "_world_scenario", slow_and_logged)
+    ctx = mp.get_context("fork")  # the children inherit the patched function
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_build_in_child, args=(small, 0.02, q)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    results = [q.get(timeout=300) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    assert [r[0] for r in results] == ["ok", "ok"], results
+    assert results[0][1] == results[1][1]  # one world, loaded by both
+    calls = log.read_text().split()
+    sids = [int(s) for s in calls[1::2]]
+    assert sorted(sids) == sorted(int(k) for k in small.split_index("test"))  # each scenario simulated once
+    assert len(set(calls[0::2])) == 1  # all by one process
