@@ -28,6 +28,22 @@ RUN_COMMAND = "run_command.txt"  # beside the results: the command that produced
 _LOCAL_OPTIONS = {"--out": True, "--leaderboards": True, "--scheduler": True, "--resume": False, "--json": False}
 
 
+def _drop_options(words: list[str], options: dict[str, bool]) -> list[str]:
+    """``words`` without the options named in ``options`` (True: the option takes a value, given
+    as the next word or after ``=``)."""
+    kept, skip = [], False
+    for w in words:
+        if skip:
+            skip = False
+            continue
+        name = w.split("=", 1)[0]
+        if name in options:
+            skip = options[name] and "=" not in w
+            continue
+        kept.append(w)
+    return kept
+
+
 def portable_command(command: str) -> str:
     """``command`` as a reader reruns it elsewhere: without the folders it wrote to (``--out``,
     ``--leaderboards``), a Dask scheduler's address, ``--resume`` or ``--json``, which change
@@ -39,19 +55,23 @@ def portable_command(command: str) -> str:
         words = shlex.split(command)
     except ValueError:  # an unbalanced quote: keep it as it was recorded
         return command
-    kept, skip = [], False
-    for w in words:
-        if skip:
-            skip = False
-            continue
-        name = w.split("=", 1)[0]
-        if name in _LOCAL_OPTIONS:
-            skip = _LOCAL_OPTIONS[name] and "=" not in w
-            continue
-        kept.append(w)
+    kept = _drop_options(words, _LOCAL_OPTIONS)
     if kept[:2] == ["dsebench", "report"]:
         kept = [("RESULTS" if Path(w).is_absolute() else w) if not w.startswith("-") else w for w in kept]
     return " ".join(shlex.quote(w) for w in kept)
+
+
+def whole_suite_command(command: str) -> str:
+    """The recorded ``dsebench run`` ``command`` without ``--only`` or ``--plan``: what reproduces a
+    board collected from the cells of several runs (``dsebench report --collect``), where the
+    recorded command is only the last piece's."""
+    import shlex
+
+    try:
+        words = shlex.split(command)
+    except ValueError:
+        return command
+    return " ".join(shlex.quote(w) for w in _drop_options(words, {"--only": True, "--plan": False}))
 
 
 def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Path:
@@ -95,6 +115,8 @@ def write_report(results_dir, suite_name: str, command: str, out_dir=None) -> Pa
         if fn(path) is not None:
             made.append(path.name)
     md, detail = out / f"{suite_name}.md", out / f"{suite_name}-detail.md"
+    if rebuilt_by and "--collect" in rebuilt_by.split():  # cells of several runs: the whole suite reproduces them
+        command = whole_suite_command(command)
     command, rebuilt_by = portable_command(command), rebuilt_by and portable_command(rebuilt_by)
     text = render(df, suite_name, command, made, rebuilt_by=rebuilt_by, evidence=evidence, detail=detail.name,
                   missing=missing_cells(df, suite_name))

@@ -262,6 +262,18 @@ def test_a_boards_reproduce_line_names_no_local_folder():
     assert portable_command("dsebench run 'my suite.toml' -j 2") == "dsebench run 'my suite.toml' -j 2"
 
 
+def test_a_collected_boards_reproduce_line_is_the_whole_suite():
+    """A board collected from pieces (`dsebench report --collect`) is reproduced by the whole
+    suite, not by the last piece's `--only` command that its results folder recorded."""
+    from dsebench.bench.report import portable_command, whole_suite_command
+
+    piece = "dsebench run realistic -j 2 --out /root/runs/realistic --only estimator=dae,layout=A5 --plan"
+    assert whole_suite_command(piece) == "dsebench run realistic -j 2 --out /root/runs/realistic"
+    assert portable_command(whole_suite_command(piece)) == "dsebench run realistic -j 2"
+    assert whole_suite_command("dsebench run smoke --only=estimator=ekf") == "dsebench run smoke"
+    assert whole_suite_command("dsebench run 'my suite.toml'") == "dsebench run 'my suite.toml'"
+
+
 RANDOMISED = """
 description = "randomised training designs"
 [dataset]
@@ -545,6 +557,9 @@ def test_report_collect_builds_the_board_of_every_piece_run_into_a_folder(tmp_pa
     assert worlds() == {0.0, 0.05}
     board = (tmp_path / "lb2" / "tiny.md").read_text()
     assert "the paper's world" in board and "mismatch 0.05" in board
+    # reproduced by the whole suite, not by the last piece's --only command the folder recorded
+    reproduce = board.split("Reproduce: `")[1].split("`")[0]
+    assert "--only" not in reproduce and reproduce.startswith("dsebench run ")
 
 
 def test_dask_gives_the_same_results_as_local(tmp_path):
