@@ -27,10 +27,13 @@ def clip(v, lo, hi):
     return min(max(v, lo), hi)
 
 
+# The small helpers below take scalars only: an array argument costs a reference count at each
+# call, which in these per-row loops cost more than the arithmetic (IEEET1 on 671 UKF sigma points
+# 7x slower); the arithmetic and its order are those of the array forms they replaced.
 @jit(inline="always")
-def row(a, b):
-    """The row of a context vector that serves batch row b (one row broadcasts)."""
-    return b if a.shape[0] > 1 else 0
+def row(n_rows, b):
+    """The row of a context vector of ``n_rows`` rows that serves batch row b (one row broadcasts)."""
+    return b if n_rows > 1 else 0
 
 
 @jit
@@ -48,7 +51,7 @@ def emf(x, i_delta, fld, i_psifd, i_psi1d, i_psi1q, i_psi2q, gd1, gq1, cls, e_cl
             ed = x[b, i_psi1q[j]] if i_psi1q[j] >= 0 else 0.0
             psi_d[b, k] = gd1[j] * x[b, i_psifd[j]] + (1 - gd1[j]) * x[b, i_psi1d[j]]
             psi_q[b, k] = -gq1[j] * ed + (1 - gq1[j]) * x[b, i_psi2q[j]]
-        r = row(e_cls, b)
+        r = row(e_cls.shape[0], b)
         for j in range(cls.shape[0]):
             psi_d[b, cls[j]] = e_cls[r, j]
         for k in range(ng):
@@ -75,11 +78,12 @@ def currents(e, vt, rot, inv_jxpp, psi_d, psi_q):
 
 
 @jit(inline="always")
-def saturation(j, eqp, psi_d, psi_q, on_eqp, msat_a, msat_b, sat_kq):
-    """(the d-axis term added to XadIfd, the q-axis term added to E'd's equation) of field machine j."""
-    xs = eqp if on_eqp[j] else np.sqrt(psi_d**2 + psi_q**2)
-    se = msat_b[j] * max(xs - msat_a[j], 0.0) ** 2 / max(xs, 1e-6)
-    return se * (eqp if on_eqp[j] else psi_d), se * sat_kq[j] * psi_q
+def saturation(eqp, psi_d, psi_q, on_eqp, a, b, kq):
+    """(the d-axis term added to XadIfd, the q-axis term added to E'd's equation) of a field machine
+    with saturation constants ``a``, ``b``, ``kq``, on E'q where ``on_eqp``, else on |psi''|."""
+    xs = eqp if on_eqp else np.sqrt(psi_d**2 + psi_q**2)
+    se = b * max(xs - a, 0.0) ** 2 / max(xs, 1e-6)
+    return se * (eqp if on_eqp else psi_d), se * kq * psi_q
 
 
 @jit
@@ -93,7 +97,7 @@ def field_current(x, i_psifd, i_psi1d, id_f, psi_d, psi_q, Xd, Xdp, Xl, gd2, has
             eqp, psikd, i_d = x[b, i_psifd[j]], x[b, i_psi1d[j]], id_f[b, j]
             xad[b, j] = eqp + (Xd[j] - Xdp[j]) * (i_d - gd2[j] * (psikd + (Xdp[j] - Xl[j]) * i_d - eqp))
             if has_sat:
-                sd, sq = saturation(j, eqp, psi_d[b, j], psi_q[b, j], on_eqp, msat_a, msat_b, sat_kq)
+                sd, sq = saturation(eqp, psi_d[b, j], psi_q[b, j], on_eqp[j], msat_a[j], msat_b[j], sat_kq[j])
                 xad[b, j] = xad[b, j] + sd
                 sat_q[b, j] = sq
     return xad, sat_q
@@ -127,13 +131,10 @@ def field_derivative(x, dx, i_psifd, i_psi1d, i_psi1q, i_psi2q, id_f, iq_f, efd_
 
 
 @jit(inline="always")
-def transducer(x, dx, b, j, vt, i_vm, t_r):
-    """The measured voltage of device j: its lag state where it has one (writing its derivative)."""
-    if i_vm[j] < 0:
-        return vt
-    vm = x[b, i_vm[j]]
-    dx[b, i_vm[j]] = (vt - vm) / t_r[j]
-    return vm
+def transducer(vt, vm, t_r):
+    """(the measured voltage, its derivative) of a voltage transducer whose lag state is ``vm``:
+    t_r dvm/dt = vt - vm. A device without the lag (no state) measures vt itself."""
+    return vm, (vt - vm) / t_r
 
 
 @jit(inline="always")
@@ -149,10 +150,12 @@ def ieeet1(x, dx, vref, vabs, owners, i_vr, i_efd, i_xf, i_vm, i_ll, TR, KA, TA,
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rv = row(vref, b)
+        rv = row(vref.shape[0], b)
         for j in range(n):
             vr, efd, xf = x[b, i_vr[j]], x[b, i_efd[j]], x[b, i_xf[j]]
-            vm = transducer(x, dx, b, j, vabs[b, owners[j]], i_vm, TR)
+            vm, k = vabs[b, owners[j]], i_vm[j]
+            if k >= 0:
+                vm, dx[b, k] = transducer(vm, x[b, k], TR[j])
             kf_tf = KF[j] / TF[j]
             vf = kf_tf * efd - xf
             err = vref[rv, j] - vm - vf
@@ -174,7 +177,7 @@ def sexs(x, dx, vref, vabs, owners, i_ll, i_efd, TATB, TB, K, TE, EMIN, EMAX):
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rv = row(vref, b)
+        rv = row(vref.shape[0], b)
         for j in range(n):
             ll, efd = x[b, i_ll[j]], x[b, i_efd[j]]
             y, dx[b, i_ll[j]] = lead_lag(ll, vref[rv, j] - vabs[b, owners[j]], TATB[j] * TB[j], TB[j])
@@ -190,10 +193,12 @@ def exst1(x, dx, vref, vabs, owners, xad, i_vm, i_ll, i_va, i_xf, use_xad, TR, V
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rv = row(vref, b)
+        rv = row(vref.shape[0], b)
         for j in range(n):
             vt = vabs[b, owners[j]]
-            vm = transducer(x, dx, b, j, vt, i_vm, TR)
+            vm, k = vt, i_vm[j]
+            if k >= 0:
+                vm, dx[b, k] = transducer(vt, x[b, k], TR[j])
             va, xf = x[b, i_va[j]], x[b, i_xf[j]]
             lo, hi = vt * VRMIN[j], vt * VRMAX[j]
             if use_xad:
@@ -231,9 +236,11 @@ def esst3a(x, dx, vref, vabs, owners, xad, vt_c, it_c, i_vc, i_ll, i_vr, i_vm, u
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rv = row(vref, b)
+        rv = row(vref.shape[0], b)
         for j in range(n):
-            vc = transducer(x, dx, b, j, vabs[b, owners[j]], i_vc, TR)
+            vc, k = vabs[b, owners[j]], i_vc[j]
+            if k >= 0:
+                vc, dx[b, k] = transducer(vc, x[b, k], TR[j])
             y = clip(vref[rv, j] - vc, VIMIN[j], VIMAX[j])
             if i_ll[j] >= 0:
                 y, dx[b, i_ll[j]] = lead_lag(x[b, i_ll[j]], y, TC[j], TB[j])
@@ -259,7 +266,7 @@ def tgov1(x, dx, p0, i_omega, owners, i_p1, i_x2, R, T1, VMAX, VMIN, T2, T3, Dt)
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rp = row(p0, b)
+        rp = row(p0.shape[0], b)
         for j in range(n):
             dw = x[b, i_omega[owners[j]]] - 1.0
             p1, x2 = x[b, i_p1[j]], x[b, i_x2[j]]
@@ -275,7 +282,7 @@ def ieeeg1(x, dx, p0, i_omega, owners, i_ll, i_gv, i_stage, K, T1, T2, T3, UO, U
     nb, n = x.shape[0], owners.shape[0]
     out = np.empty((nb, n))
     for b in range(nb):
-        rp = row(p0, b)
+        rp = row(p0.shape[0], b)
         for j in range(n):
             dw = x[b, i_omega[owners[j]]] - 1.0
             y = K[j] * dw
