@@ -211,10 +211,19 @@ def environment() -> dict:
             "cpu_count": os.cpu_count(), "torch_threads": threads, "gpu": gpu or "none",
             # the grid model's arithmetic (grid_models/kernel.py): its two forms agree to rounding only
             "model_kernel": _model_kernel(),
+            # glibc's allocator as the entry point left it (bench/allocator.py): the same numbers either
+            # way, but a latency measured with freed memory kept is not one measured without
+            "allocator": _allocator(),
             # the float64 code path numpy and OpenBLAS took (dsebench/numerics.py) and the SIMD torch
             # dispatches to: the name in "cpu" does not say whether this EPYC has AVX-512
             **numerics.describe(), "torch_cpu_capability": _torch_capability(),
             **{f"version_{k}": v for k, v in versions.items()}}
+
+
+def _allocator() -> str:
+    from dsebench.bench.allocator import allocator_note
+
+    return allocator_note().removeprefix("allocator: ")
 
 
 def _excluded(rel: str) -> bool:

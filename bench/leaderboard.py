@@ -801,7 +801,8 @@ def _footer(df, command, rebuilt_by) -> list[str]:
     return ["---", f"{commit}; {env.get('cpu', '?')} ({env.get('cpu_count', '?')} CPUs"
             f", torch threads {env.get('torch_threads', '?')}, GPU {env.get('gpu', 'none')}); Python "
             f"{env.get('python', '?')}, numpy {env.get('version_numpy', '?')}, torch {env.get('version_torch', '?')}"
-            f", filterpy {env.get('version_filterpy', '?')}, model kernel {env.get('model_kernel', 'numpy')}."
+            f", filterpy {env.get('version_filterpy', '?')}, model kernel {env.get('model_kernel', 'numpy')}"
+            + (f", allocator {env['allocator']}" if isinstance(env.get("allocator"), str) else "") + "."
             + (f" Code paths: {machine_phrase(df)}." if machine_phrase(df) else "")
             + (f" Training precision: {precision_phrase(df)}." if precision_phrase(df) else ""), "",
             f"Reproduce: `{command}`" + (f" (this file rebuilt from the stored results by `{rebuilt_by}`)"

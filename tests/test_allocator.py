@@ -45,3 +45,25 @@ def test_tune_allocator_is_idempotent_and_says_what_it_did(monkeypatch):
     first = allocator.tune_allocator()
     assert allocator.tune_allocator() is first
     assert ("freed memory kept" in allocator.allocator_note()) is first
+
+
+def test_results_and_boards_name_the_allocator(monkeypatch):
+    """A cell's environment says how the allocator was left, and a board's footer repeats it: a
+    latency measured with freed memory kept is not comparable with one measured without."""
+    import pandas as pd
+
+    from dsebench.bench import environment
+    from dsebench.bench.leaderboard import _footer
+
+    monkeypatch.setattr(allocator, "_state", {"done": True, "mmap_threshold": 32 * 1024**2,
+                                              "trim_threshold": 1024**3})
+    environment.environment.cache_clear()
+    try:
+        env = environment.environment()
+    finally:
+        environment.environment.cache_clear()  # the next caller sees this process's own allocator
+    assert env["allocator"] == "glibc, freed memory kept (mmap threshold 32 MiB, trim threshold 1 GiB)"
+    footer = "\n".join(_footer(pd.DataFrame({f"env_{k}": [v] for k, v in env.items()}), "dsebench run smoke", None))
+    assert "allocator glibc, freed memory kept (mmap threshold 32 MiB" in footer
+    old = "\n".join(_footer(pd.DataFrame({"env_commit": ["abc"]}), "dsebench run smoke", None))
+    assert "allocator" not in old  # cells from before the field: nothing claimed
