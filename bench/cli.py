@@ -314,7 +314,8 @@ def _command_line(argv_tail) -> str:
 def cmd_run(args) -> int:
     import os
 
-    if args.jobs > 1:  # workers share the cores: BLAS threads per worker, set before numpy loads
+    if args.jobs > 1:  # workers share the cores: BLAS threads per worker, for processes started afresh (Dask's);
+        # the forked workers of the local executor have numpy loaded already and limit theirs (runner._share_cores)
         share = str(max(1, (os.cpu_count() or 1) // args.jobs))
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, share)

@@ -844,12 +844,22 @@ def _build_worlds(ds, cells, jobs, progress):
 
 
 def _share_cores(jobs: int) -> None:
-    """Each of ``jobs`` workers gets its share of the cores for torch (no oversubscription)."""
+    """Each of ``jobs`` workers gets its share of the cores for torch and for numpy's BLAS (no
+    oversubscription).
+
+    The BLAS pool is limited here, in the worker, through threadpoolctl: numpy (and its OpenBLAS,
+    which sizes its pool when it loads) is already imported by the time ``dsebench run`` reads
+    ``-j``, so the ``OPENBLAS_NUM_THREADS`` it sets reaches only processes started afresh (Dask's),
+    not these forked workers. Without it, ``-j 2`` on 2 cores ran 4 busy threads, and a filter
+    cell took 5 to 7 times as long (measured 2026-12-24)."""
     import os
 
     import torch
+    from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // jobs))
+    share = max(1, (os.cpu_count() or 1) // jobs)
+    torch.set_num_threads(share)
+    threadpool_limits(limits=share, user_api="blas")  # kept for the worker's life (not a with-block)
 
 
 def _run_dask(todo, args, store, jobs, scheduler):

@@ -562,6 +562,29 @@ def test_report_collect_builds_the_board_of_every_piece_run_into_a_folder(tmp_pa
     assert "--only" not in reproduce and reproduce.startswith("dsebench run ")
 
 
+def _blas_threads():
+    from threadpoolctl import threadpool_info
+
+    return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+
+def test_each_worker_gets_its_share_of_blas_threads():
+    """`-j N`: each forked worker's BLAS pool is cut to its share of the cores. numpy is loaded before
+    the CLI reads -j, so an environment variable set then reaches no forked worker; with the
+    parent's pool of 2 threads, -j 2 on 2 cores ran 4 busy threads (a filter cell 5-7x slower)."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from threadpoolctl import threadpool_limits
+
+    jobs = os.cpu_count() or 1  # a share of one thread each, whatever the machine
+    with threadpool_limits(limits=2, user_api="blas"):  # the parent's pool as dsebench run has it on 2 cores
+        with ProcessPoolExecutor(max_workers=1, mp_context=get_context("fork"), initializer=runner._share_cores,
+                                 initargs=(jobs,)) as pool:
+            assert pool.submit(_blas_threads).result() == [1]
+
+
 def test_dask_gives_the_same_results_as_local(tmp_path):
     pytest.importorskip("distributed")
     suite = load_suite(str(_suite(tmp_path)))
