@@ -850,8 +850,8 @@ def _share_cores(jobs: int) -> None:
     The BLAS pool is limited here, in the worker, through threadpoolctl: numpy (and its OpenBLAS,
     which sizes its pool when it loads) is already imported by the time ``dsebench run`` reads
     ``-j``, so the ``OPENBLAS_NUM_THREADS`` it sets reaches only processes started afresh (Dask's),
-    not these forked workers. Without it, ``-j 2`` on 2 cores ran 4 busy threads, and a filter
-    cell took 5 to 7 times as long (measured 2026-12-24)."""
+    not these forked workers. Without it, ``-j 2`` on 2 cores ran four busy threads on the two
+    cores (load average 4 in the realistic rerun of 2026-12-24)."""
     import os
 
     import torch

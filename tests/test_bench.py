@@ -571,7 +571,7 @@ def _blas_threads():
 def test_each_worker_gets_its_share_of_blas_threads():
     """`-j N`: each forked worker's BLAS pool is cut to its share of the cores. numpy is loaded before
     the CLI reads -j, so an environment variable set then reaches no forked worker; with the
-    parent's pool of 2 threads, -j 2 on 2 cores ran 4 busy threads (a filter cell 5-7x slower)."""
+    parent's pool of 2 threads, -j 2 on 2 cores ran 4 busy threads."""
     import os
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
