@@ -28,8 +28,9 @@ def clip(v, lo, hi):
 
 
 # The small helpers below take scalars only: an array argument costs a reference count at each
-# call, which in these per-row loops cost more than the arithmetic (IEEET1 on 671 UKF sigma points
-# 7x slower); the arithmetic and its order are those of the array forms they replaced.
+# call, which in these per-row loops cost more than the arithmetic (IEEET1 on 671 UKF sigma points:
+# 0.50 ms with array arguments against 0.07 ms, as the session before this change measured it);
+# the arithmetic and its order are those of the array forms they replaced.
 @jit(inline="always")
 def row(n_rows, b):
     """The row of a context vector of ``n_rows`` rows that serves batch row b (one row broadcasts)."""
