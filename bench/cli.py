@@ -605,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=cmd_archive_pack)
     q = asub.add_parser("unpack", help="write a packed run's cells into a results folder",
                         description="Write the cells of a packed run that the results folder lacks.")
-    q.add_argument("packed", help="packed run, e.g. runs/realistic")
+    q.add_argument("packed", help="packed run, e.g. runs/realistic-rerun")
     q.add_argument("--out", required=True, help="results directory to write (dsebench run --out, dsebench report)")
     q.set_defaults(func=cmd_archive_unpack)
 
