@@ -77,10 +77,12 @@ def _world_of(rows: pd.DataFrame) -> str:
 def error_vs_pmus(df: pd.DataFrame, path: Path) -> Path | None:
     """Mean l2,rel against the number of PMUs, one line per estimator, one panel per world, with the
     cells' 95 % bootstrap intervals as bands where the results have them (``l2rel_low``,
-    ``l2rel_high``); a log error axis where the values span more than two decades."""
+    ``l2rel_high``); a log error axis where the values span more than two decades. None where
+    fewer than two PMU counts are scored, or where two layouts share a count (a placement study:
+    a point would be the mean of different placements, which the tables compare instead)."""
     df = normalise(df)
     ok = df[(df["status"] == "ok") & (df["dropout"] == 0)]
-    if ok.empty or ok["n_pmus"].nunique() < 2:
+    if ok.empty or ok["n_pmus"].nunique() < 2 or (ok.groupby("n_pmus")["layout"].nunique() > 1).any():
         return None
     # one panel per world: a row per events level, a column per grid (mismatch, then other simulators)
     mismatches = sorted({(s != "dsebench", s, float(m)) for s, m in zip(ok["simulator"], ok["mismatch"])})

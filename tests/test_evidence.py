@@ -226,3 +226,19 @@ def test_the_summary_of_a_realistic_sized_board_fits_on_one_screen():
     assert end - start <= 40, end - start
     assert md[end] == "## Worlds, rows and scores"
     assert any("realistic-distribution.png" in ln for ln in md[start:end])
+
+
+def test_the_error_against_pmu_count_figure_is_drawn_only_where_a_count_is_one_layout(tmp_path):
+    """A placement study (B1..B3, ten PMUs each) has no error-against-count curve: a point would be
+    the mean of different placements. A PMU-count study has one."""
+    from dsebench.bench.plots import error_vs_pmus
+
+    def results(layouts):
+        return pd.DataFrame([dict(estimator="Linear", estimator_name="linear", layout=lay, n_pmus=n, mismatch=0.0,
+                                  events="oracle", simulator="dsebench", dropout=0.0, status="ok", l2rel=1.0 + 0.1 * n)
+                             for lay, n in layouts])
+
+    assert error_vs_pmus(results([("B1", 10), ("B2", 10), ("B1+B2+B3", 30)]), tmp_path / "b.png") is None
+    assert not (tmp_path / "b.png").exists()
+    out = error_vs_pmus(results([("A8", 1), ("A5", 5), ("A4", 10)]), tmp_path / "a.png")
+    assert out is not None and out.exists()
