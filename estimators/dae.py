@@ -33,7 +33,12 @@ Each frame k:
      :meth:`dsebench.grid_models.dynamics.GridModel.admittance`, rebuilt for each topology told, I_N the
      machines' Norton currents E''/jX''d, I_zip the ZIP loads' currents), two real rows per bus with
      noise sigma_g,b = ``q_g`` times the bus's current scale (the net currents that meet there at
-     the operating point: branches, load, machines): model mismatch, not near zero;
+     the operating point: branches, load, machines): model mismatch, not near zero. With
+     ``adapt_g`` (the default) each stream scales sigma_g,b^2 by a factor lambda that it estimates
+     from its own quiet frames (variance component estimation, :meth:`DAE._adapt_noise`; with
+     ``adapt_r``, a factor on R for each kind of PMU channel too), so it is tight where the model
+     holds and loose where it does not; ``q_g`` is its starting value, and frames with an injection
+     use at least it;
    - **Huber weights** (iteratively reweighted, each step): a bus whose standardised balance residual
      rho_b (by sigma_g,b and the variance its rows get from the prior of the machine states)
      exceeds ``huber_c`` has its rows' variance divided by w_b = huber_c / rho_b. A faulted line the
@@ -94,6 +99,12 @@ LAG_STEP = 0.2
 #: of the PMUs' accuracy floor (1e-3 p.u., 0.05 deg). A quiet frame converges in 3 steps (the third
 #: moves ~1e-9); a fault's reweighting may use all ``iterations``
 STEP_TOL = 1e-7
+#: the adaptive noise (``adapt_g``): the variance factors (lambda of sigma_g^2, and those of R) stay
+#: within these bounds (q_g 0.02 then spans 0.0002 to 0.2 of each bus's current)
+ADAPT_BOUNDS = (1e-4, 1e2)
+#: their prior: a factor 1 with the weight of this many redundant rows of its group (a quiet frame
+#: adds the redundancy numbers of its rows, a few to a few tens), so the first frames do not swing it
+ADAPT_PRIOR = 10.0
 #: the EMF states, in the order of the EMF Jacobian's batched rows
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 
@@ -156,14 +167,18 @@ class DAE(_KalmanBase):
     (``model_error``, ``model_seed``, ``substeps``, ``q_scale``, ``pmu_tf``, ``current_error``), plus ``q_g`` (the
     current balance's noise, a fraction of each bus's current scale), ``huber_c`` (the robust
     constant, in standard deviations), ``iterations`` (Gauss-Newton steps per frame),
-    ``v_prior`` (the spread of the bus voltages' prediction, p.u.) and ``hold_voltages`` (predict the
-    machines at the voltages last estimated while an injection is on; False: at the network's).
+    ``v_prior`` (the spread of the bus voltages' prediction, p.u.), ``hold_voltages`` (predict the
+    machines at the voltages last estimated while an injection is on; False: at the network's),
+    ``adapt_g`` (estimate the balance noise's scale from the stream itself, :meth:`_adapt_noise`;
+    ``q_g`` is then its starting value), ``adapt_r`` (estimate R's scale per channel kind the same
+    way) and ``g_memory`` (those estimates' memory, frames).
     """
 
     name = "dae"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
-                 huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02):
+                 huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02,
+                 adapt_g=True, adapt_r=False, g_memory=250):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -177,6 +192,9 @@ class DAE(_KalmanBase):
         self.v_prior = v_prior
         self.hold_voltages = hold_voltages
         self.current_error = current_error
+        self.adapt_g = adapt_g
+        self.adapt_r = adapt_r
+        self.g_memory = g_memory
 
     def _rules(self):
         return self._model_rules() + [
@@ -185,6 +203,9 @@ class DAE(_KalmanBase):
             ("iterations", in_range(self.iterations, 1, integer=True), "an integer >= 1"),
             ("v_prior", in_range(self.v_prior, 0, low_open=True), "a number > 0 [p.u.]"),
             ("hold_voltages", isinstance(self.hold_voltages, (bool, np.bool_)), "True or False"),
+            ("adapt_g", isinstance(self.adapt_g, (bool, np.bool_)), "True or False"),
+            ("adapt_r", isinstance(self.adapt_r, (bool, np.bool_)), "True or False"),
+            ("g_memory", in_range(self.g_memory, 1), "a number >= 1 [frames]"),
         ]
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
@@ -233,7 +254,9 @@ class DAE(_KalmanBase):
 
     def fit_info(self):
         return {"q_g": float(self.q_g), "huber_c": float(self.huber_c), "iterations": int(self.iterations),
-                "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages)}
+                "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages),
+                "adapt_g": bool(self.adapt_g), "adapt_r": bool(self.adapt_r),
+                "g_memory": float(self.g_memory)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
@@ -249,6 +272,11 @@ class DAE(_KalmanBase):
                 "failure": None, "theta_out": None, "zf": None, "Y": ys, "Yri": yri,
                 "w": np.ones(nb), "injection": False, "n_injection": 0, "iterations_used": 0,
                 "u": None, "disturbed": 0, "patterns": {},
+                # the balance noise's variance factor lambda (sigma_g^2 lambda) and R's per channel kind
+                # (V, theta, f, current rows), and their estimate's running sums (adapt_g): weighted
+                # squared residuals and redundancy, per group (those four, then the balance rows)
+                "g_factor": 1.0, "r_factor": np.ones(4), "g_stats": None, "g_hold": False,
+                "g_sums": (np.full(5, ADAPT_PRIOR), np.full(5, ADAPT_PRIOR)),
                 # the EKF's disturbance test runs when the fault is not told (events breakers or none)
                 "handling": not (events is not None and events.knows_fault)}
 
@@ -281,11 +309,13 @@ class DAE(_KalmanBase):
                 disturbed = yield from self._chi2_disturbed(st, proc, z, t)
             if disturbed and not st["injection"]:  # this frame's prior takes the disturbed process noise
                 st["P"] = FPF + self._q_disturbance()
+            st["g_hold"] = disturbed  # a disturbed frame's balance rows: at least the prior's noise
             post = self._update(st, proc, z, v, t, freeze_machines=disturbed)
             if st["k"] > 0 and post[-1] and not (st["injection"] or disturbed):
                 # an injection the prediction did not have (a fault just on): this frame's prior takes
                 # the disturbed process noise too, and the update is done again from it
                 st["P"] = FPF + self._q_disturbance()
+                st["g_hold"] = True  # and the balance rows at least the prior's noise (_factor_in_use)
                 post = self._update(st, proc, z, v, t)
             was = st["injection"]
             st["y"], st["P"], u, value, rows, injection = post
@@ -295,6 +325,9 @@ class DAE(_KalmanBase):
                 # the disturbance is over (the fault cleared): re-anchor, as the EKF does
                 st["P"] = st["P"] + np.diag((REANCHOR * self.p0_) ** 2)
             st["n_injection"] += int(st["injection"])
+            st["g_hold"] = False
+            if (self.adapt_g or self.adapt_r) and st["k"] > 0 and not (st["injection"] or was or disturbed):
+                self._adapt_noise(st)
             st["u"] = u
             if not st["injection"] and rows:  # the divergence watch judges the frames the model explains
                 st["nis"] = (st["nis"] + [value / rows])[-NIS_WINDOW:]
@@ -464,8 +497,11 @@ class DAE(_KalmanBase):
             P = P_prior.copy()
             P[:nx, :] = 0.0
             P[:, :nx] = 0.0
-        r2 = self.r_[keep] ** 2
-        sg2 = self.sigma_g_**2
+        # the PMU rows' noise: R times the stream's factor of each channel kind (V, theta, f, current)
+        group = np.where(keep < proc.m3, keep % 3, 3)
+        r_design = self.r_[keep] ** 2
+        r2 = r_design * st["r_factor"][group]
+        sg2 = self.sigma_g_**2 * self._factor_in_use(st)
         s = self._start(proc, s_pr, z, keep)
         mp = keep.size
         # the current channels' rows among the kept ones, and their terminal (Huber-weighted pairs)
@@ -474,7 +510,7 @@ class DAE(_KalmanBase):
         for it in range(int(self.iterations)):
             r, g = self.residuals(st, proc, s, z, keep, t)
             if cur.size:  # a terminal whose current the model's branch does not explain (a fault on it)
-                r2 = self.r_[keep] ** 2
+                r2 = r_design * st["r_factor"][group]
                 r2[cur] /= self._current_weights(r[cur], r2[cur], term)[term]
             rows, cols, vals, shape = self._jacobian_triplets(st, proc, s, keep, t)
             pattern = self._pattern(st, proc, t, keep, rows, cols, shape)
@@ -484,7 +520,7 @@ class DAE(_KalmanBase):
             # the balance rows' variance from the machine states' prior (the diagonal of J_y P J_y'): a
             # bus whose residual the machines' uncertainty explains is not an unknown injection
             var_x = np.diag(S)[mp:].copy()
-            w = self._weights(g, var_x)
+            w = self._weights(g, var_x, sg2)
             pattern.add_ju_jut(S, u_vals, self.v_prior**2)
             S[np.diag_indices_from(S)] += np.concatenate([r2, sg2 / w, sg2 / w])
             L = scipy.linalg.cholesky(S, lower=True, check_finite=False)
@@ -498,13 +534,19 @@ class DAE(_KalmanBase):
             if moved < STEP_TOL:
                 break
         st["iterations_used"] = it + 1
+        if self.adapt_g or self.adapt_r:
+            st["g_stats"] = self._group_redundancy(L, a, np.concatenate([r2, sg2 / w, sg2 / w]),
+                                                   np.concatenate([group, np.full(2 * w.size, 4)]),
+                                                   np.concatenate([np.ones(mp, bool), w >= 1.0, w >= 1.0]))
         r, g = self.residuals(st, proc, s, z, keep, t)
-        w = self._weights(g, var_x)
+        w = self._weights(g, var_x, sg2)
         st["w"] = w
         # the covariance at the last linearisation: P - (J_y P)' S^-1 (J_y P) for y's block
         W = scipy.linalg.solve_triangular(L, JPy, lower=True, check_finite=False)
         P_post = P - W.T @ W
-        value = float(np.sum(r[:mp] ** 2 / r2)) if mp else 0.0
+        # the divergence watch's statistic on the designer's R (the adapted factors would explain away
+        # the misfit it watches for)
+        value = float(np.sum(r[:mp] ** 2 * st["r_factor"][group] / r2)) if mp else 0.0
         if freeze_machines:  # no cross-covariance was used, none is created: the x block is the prior's
             P_post[:nx, :nx] = P_prior[:nx, :nx]
         return s[:n], 0.5 * (P_post + P_post.T), s[n:], value, mp, bool(np.min(w) < INJECTION_W)
@@ -569,14 +611,73 @@ class DAE(_KalmanBase):
         d[m.n_states:] = np.maximum(d[m.n_states:], LAG_STEP**2)
         return np.diag(d)
 
-    def _weights(self, g, var_x):
+    def _weights(self, g, var_x, sg2):
         """Huber's weights per bus on the balance residual g (n_bus,) complex, standardised by the
-        balance noise and the variance ``var_x`` (2 n_bus,) that the machine states' prior gives each
-        row: rho_b = sqrt of the mean of g_r^2 / (sigma_g,b^2 + var_r) over the bus's two rows."""
+        balance noise ``sg2`` (n_bus,: sigma_g,b^2, times the stream's factor) and the variance
+        ``var_x`` (2 n_bus,) that the machine states' prior gives each row: rho_b = sqrt of the mean
+        of g_r^2 / (sigma_g,b^2 + var_r) over the bus's two rows."""
         nb = g.size
-        sg2 = self.sigma_g_**2
         rho = np.sqrt(0.5 * (g.real**2 / (sg2 + var_x[:nb]) + g.imag**2 / (sg2 + var_x[nb:])))
         return np.minimum(1.0, self.huber_c / np.maximum(rho, 1e-300))
+
+    @staticmethod
+    def _group_redundancy(L, a, W, group, use):
+        """(sum of e_i^2 / W_i, sum of redundancy numbers) per group of rows (5,: the PMU rows' V,
+        theta, f and current rows, the balance rows), over the rows ``use``, from the last
+        Gauss-Newton step's factor L of S = J P^- J' + W, a = S^-1 nu and W (m,) that step's noise
+        variances.
+
+        The linearised posterior residual of row i is e_i = W_i a_i, and its redundancy number (the
+        share of its noise left in the residual, 1 - (J P^+ J')_ii / W_i) is r_i = W_i (S^-1)_ii, as
+        J P^+ J' = A - A S^-1 A = W - W S^-1 W with A = S - W. If W is right, E[e_i^2 / W_i] = r_i:
+        Foerstner's variance component estimation (Helmert's, one step a frame). The groups are
+        estimated together because they compete for one residual: a balance noise estimated alone
+        grew where the PMUs' R was too small for their noise (the paper's alpha noise, drawn per
+        scenario, against an R from the training data). ``use``: False for a down-weighted bus's
+        rows (an injection says nothing about the noise of the others)."""
+        m = L.shape[0]
+        inv = scipy.linalg.solve_triangular(L, np.eye(m), lower=True, check_finite=False)
+        s_inv = np.einsum("ij,ij->j", inv, inv)  # the diagonal of S^-1 = L^-T L^-1
+        num = np.bincount(group[use], weights=(W * a**2)[use], minlength=5)
+        den = np.bincount(group[use], weights=(W * s_inv)[use], minlength=5)
+        return num, den
+
+    @staticmethod
+    def _factor_in_use(st):
+        """The balance noise's factor of this update: the stream's lambda, but at least 1 (the prior's
+        ``q_g``) while an injection is on (the frame before found one, or this frame's first solve
+        did): lambda is the model's mismatch in quiet frames, and a network that carries an unknown
+        injection is not quiet. Measured on the check data with the balance factor alone (a fault on
+        16-17 told only by its breaker, 39 PMUs): with lambda there too, the fault-on frames scored
+        2.78 % against 2.47 %."""
+        lam = st["g_factor"]
+        return max(lam, 1.0) if (st["injection"] or st.get("g_hold")) else lam
+
+    def _adapt_noise(self, st):
+        """Update the stream's balance-noise factor lambda, and the PMU channels' R factors, from a
+        quiet frame's statistics (:meth:`_group_redundancy`): per group, exponentially weighted sums
+        of the weighted squared residuals and of the redundancy over the last ``g_memory`` frames,
+        started at a factor 1 with the weight of ``ADAPT_PRIOR`` rows; the factor is their ratio
+        (each frame's squared residuals in the units of the factor it used), within
+        ``ADAPT_BOUNDS``. Only frames with no injection and no disturbance, this one or the one
+        before, count: a fault the model does not have is not its mismatch. What it estimates is the
+        noise the model's balance shows on this grid, measured by the PMUs alone, so the same
+        estimator is tight where the model is exact and loose where it is off, with no look at any
+        world's truth."""
+        if st["g_stats"] is None:
+            return
+        num, den = st["g_stats"]
+        beta = 1.0 - 1.0 / float(self.g_memory)
+        lam = np.append(st["r_factor"], self._factor_in_use(st))
+        # the sums in units of the factors' noise: num / den estimates lambda_true / lambda_in_use
+        s_num, s_den = st["g_sums"]
+        s_num, s_den = beta * s_num + num * lam, beta * s_den + den
+        st["g_sums"] = (s_num, s_den)
+        new = np.clip(s_num / s_den, *ADAPT_BOUNDS)
+        if self.adapt_g:
+            st["g_factor"] = float(new[4])
+        if self.adapt_r:
+            st["r_factor"] = new[:4]
 
     def _diverged(self, st):
         why = super()._diverged(st)

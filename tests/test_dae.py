@@ -128,13 +128,80 @@ def test_held_voltages_predict_the_machines_at_the_voltages_found():
     assert DAE().fit(problem).fit_info()["hold_voltages"] is True
 
 
+def test_the_adaptive_balance_noise_tightens_where_the_model_is_exact():
+    """adapt_g: on the exact model, told the fault, C37.118 PMUs at every bus, the balance noise's
+    factor falls well below the prior's 1 within 1.2 s (the model's balance holds; only the PMUs'
+    errors remain) and the estimate is better than with the fixed q_g; without adapt_g it stays 1."""
+    X, Z, problem = _stream(ALL, PMUModel(error_model="c37.118"), 1.2, "c37.118")
+    told = EventInfo.from_scenario(FAULT, "oracle")
+    kinds = [n.split("_")[0] for n in problem.variables]
+    err, lam = {}, {}
+    for adapt in (False, True):
+        est = DAE(adapt_g=adapt).fit(problem)
+        state, out = est.init_state(told), []
+        for z in Z[0]:
+            state, x = est.step(state, z)
+            out.append(x)
+        lam[adapt] = state["g_factor"]
+        err[adapt] = summary(X, np.array(out)[None], problem.variables, kinds)["l2rel"]
+        assert est.fit_info()["adapt_g"] is adapt
+    assert lam[False] == 1.0 and lam[True] < 0.2, lam
+    assert err[True] < err[False], err
+
+
+def test_the_pmu_noise_factors_grow_where_the_pmus_are_noisier_than_r_says():
+    """adapt_r estimates R's factor per channel kind with the balance noise's: PMUs with a noise of
+    alpha = 0.02 beyond the C37.118 errors the problem declares (R too small) get factors above 1,
+    the angle's most (its R is the tightest), and the estimate is better than with R as declared."""
+    d = check_data()
+    X = simulate(d.problem.grid, [FAULT], duration=1.2).full_state()
+    Z, _ = measure(X, d.problem.variables, ALL, PMUModel(alpha=0.02, error_model="c37.118"), seed=0)
+    problem = Problem(ALL, tuple(channel_names(ALL)), d.problem.variables, d.problem.units, 0.02,
+                      grid=d.problem.grid, noise_model="c37.118")
+    kinds = [n.split("_")[0] for n in problem.variables]
+    err, factors = {}, {}
+    for adapt in (False, True):
+        est = DAE(adapt_g=adapt, adapt_r=adapt).fit(problem)
+        state, out = est.init_state(EventInfo.from_scenario(FAULT, "oracle")), []
+        for z in Z[0]:
+            state, x = est.step(state, z)
+            out.append(x)
+        err[adapt], factors[adapt] = summary(X, np.array(out)[None], problem.variables, kinds)["l2rel"], state["r_factor"]
+    assert (factors[False] == 1.0).all()
+    assert factors[True][:2].min() > 1.5 and factors[True][1] == factors[True][:3].max(), factors[True]
+    assert factors[True][3] == 1.0  # no current channels: their factor stays at its prior
+    assert err[True] < 0.7 * err[False], err
+
+
+def test_a_fault_nobody_told_of_does_not_move_the_balance_noise_estimate():
+    """Told only the breaker operation: the frames with an injection on (the fault) and the one after
+    leave the factor as it was, and those frames solve with at least the prior's noise."""
+    X, Z, problem = _stream(ALL, PMUModel(error_model="c37.118"), 1.0, "c37.118")
+    est = DAE(adapt_g=True).fit(problem)
+    state = est.init_state(EventInfo.from_scenario(FAULT, "breakers"))
+    lam, injection = [], []
+    for z in Z[0]:
+        state, _ = est.step(state, z)
+        lam.append(state["g_factor"])
+        injection.append(state["injection"])
+    injection = np.array(injection)
+    assert injection[21:26].all() and not injection[:21].any()  # the fault is on at frames 21 ... 25
+    assert len(set(lam[20:27])) == 1 and lam[20] < 1.0  # unchanged from the frame before it to the one after
+    assert lam[-1] != lam[20]  # and moving again once the network is quiet
+    assert est.stream_failures(state) == []
+
+
 def test_contract():
     check_estimator(DAE())
 
 
+def test_contract_adaptive():
+    check_estimator(DAE(adapt_g=True))
+
+
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
-                                          ("current_error", -0.01)])
+                                          ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1), ("g_memory", 0.5)])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)
