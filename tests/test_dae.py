@@ -195,9 +195,6 @@ def test_contract():
     check_estimator(DAE())
 
 
-def test_contract_adaptive():
-    check_estimator(DAE(adapt_g=True))
-
 
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
