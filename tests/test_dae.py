@@ -195,7 +195,6 @@ def test_contract():
     check_estimator(DAE())
 
 
-
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
                                           ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1), ("g_memory", 0.5)])

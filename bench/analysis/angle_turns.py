@@ -60,6 +60,15 @@ def cells_table(results_dir: Path) -> pd.DataFrame:
     return df
 
 
+def same_world(df: pd.DataFrame, cell) -> np.ndarray:
+    """Which rows of ``df`` (:func:`cells_table`) are of ``cell``'s world and layout."""
+    same = np.ones(len(df), bool)
+    for k in WORLD + ["layout"]:
+        numeric = pd.api.types.is_numeric_dtype(df[k])
+        same &= np.isclose(df[k].to_numpy(float), float(cell[k])) if numeric else (df[k] == cell[k]).to_numpy()
+    return same
+
+
 def rows(results_dir: Path, estimators, threshold_deg: float) -> list[list]:
     df = cells_table(results_dir)
     out = []
@@ -70,11 +79,7 @@ def rows(results_dir: Path, estimators, threshold_deg: float) -> list[list]:
         hits = flagged(sums, threshold_deg)
         if not hits:
             continue
-        same = np.ones(len(df), bool)
-        for k in WORLD + ["layout"]:
-            numeric = pd.api.types.is_numeric_dtype(df[k])
-            same &= np.isclose(df[k].to_numpy(float), float(cell[k])) if numeric else (df[k] == cell[k]).to_numpy()
-        lin = df[same & (df["estimator_name"] == "linear").to_numpy()]
+        lin = df[same_world(df, cell) & (df["estimator_name"] == "linear").to_numpy()]
         lin_sums = read_scenario_sums(results_dir, lin["key"].iloc[0]) if len(lin) else None
         world = f"m={float(cell['mismatch']):g}, {cell['events']}, {cell['simulator']}"
         out.append([cell["estimator"], world, cell["layout"],

@@ -29,23 +29,13 @@ from dsebench.bench.metrics import pooled
 from dsebench.bench.runner import read_scenario_sums
 from dsebench.bench.stats import compare, holm, pooled_interval
 
-from angle_turns import WORLD, cells_table
+from angle_turns import cells_table, same_world
 
 
 def _per_scenario(sums: dict) -> dict:
-    """Scenario id -> its own ℓ2,rel (the pool of that scenario alone)."""
-    kinds = list(sums["kinds"])
-    return {int(s): pooled(sums, kinds, index=[i])["l2rel"] for i, s in enumerate(sums["ids"])}
-
-
-def _same_world(df, cell):
-    same = np.ones(len(df), bool)
-    for k in WORLD + ["layout"]:
-        if k not in cell or k not in df:
-            continue
-        numeric = df[k].dtype.kind in "fiu"
-        same &= np.isclose(df[k].to_numpy(float), float(cell[k])) if numeric else (df[k] == cell[k]).to_numpy()
-    return same
+    """Scenario id -> its own ℓ2,rel (the pool of that scenario alone: one pool per row of the index)."""
+    own = pooled(sums, list(sums["kinds"]), index=np.arange(len(sums["ids"]))[:, None])["l2rel"]
+    return {int(s): float(v) for s, v in zip(sums["ids"], own)}
 
 
 def rows(new_dir: Path, board_dir: Path, against) -> list[list]:
@@ -64,7 +54,7 @@ def rows(new_dir: Path, board_dir: Path, against) -> list[list]:
         world = f"m={float(cell['mismatch']):g}, {cell['events']}, {cell['simulator']}"
         head = [cell["estimator"], world, cell["layout"], f"{mean:.3f} [{low:.3f}, {high:.3f}]",
                 f"{int(cell.get('lost_track', 0) or 0)} / {int(cell.get('diverged', 0) or 0)}"]
-        same = _same_world(board, cell)
+        same = same_world(board, cell)
         for name in against:
             hit = board[same & (board["estimator_name"] == name).to_numpy()]
             if not len(hit):
