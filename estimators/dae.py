@@ -62,6 +62,14 @@ Told only the breakers (or nothing), it also runs the EKF's disturbance rules
   within a frame. The frame where an injection first appears is solved again from that prior;
 - when it ends, P grows by P0 (the EKF's re-anchoring).
 
+Told the breakers, a line that opens after a disturbance is read as the end of a fault on that line
+(``infer_fault``, the default; :meth:`DAE._reconstruct_fault`): protection opens a line because it
+carries a fault. At the frame of the opening it re-estimates the frames since the disturbance was
+first flagged as if told of a bolted fault on that line from then to the opening, at 13 places
+along it, and goes on from the place whose frames predict the PMUs best. Only the opening's frame
+and the later ones change; a fault cleared with no line opened is told of by nothing and stays
+unreconstructed.
+
 Jacobians: the PMU rows and Y are analytic; E'' is linear in the fluxes (their columns are exact
 unit differences, all machines at once) and dE''/d delta = j E''; the ZIP currents by forward
 differences of each bus's own voltage (two batched calls). ``tests/test_dae.py`` checks J against
@@ -76,17 +84,20 @@ algebra is per stream.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from dsebench.grid_models.dynamics import Topology
+from dsebench.grid_models.dynamics import Fault, Topology
 
 from .base import in_range
 from .events import as_event_info
-from .grid_process import GridProcess, _wrap_deg, _wrap_rad
+from .grid_process import EPS_T, GridProcess, _wrap_deg, _wrap_rad
 from .kalman import NIS_WINDOW, PLAUSIBLE, REANCHOR, _KalmanBase
 from .kalman_core import CovarianceError, cho_nis, repair_covariance
+from .lockstep import run_frame
 
 #: a bus whose final Huber weight is below this carries an injection the model does not have
 INJECTION_W = 0.2
@@ -105,6 +116,13 @@ ADAPT_BOUNDS = (1e-4, 1e2)
 #: their prior: a factor 1 with the weight of this many redundant rows of its group (a quiet frame
 #: adds the redundancy numbers of its rows, a few to a few tens), so the first frames do not swing it
 ADAPT_PRIOR = 10.0
+#: ``infer_fault``: the places along a line that trips where the fault before it is tried (a share of
+#: the line from its from-bus; the datasets draw 0.05 to 0.95), and the most frames from the first
+#: flagged one to the breaker operation that are re-estimated (0.5 s: longer than any clearing)
+FAULT_LOCATIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+FAULT_MAX_FRAMES = 25
+#: the impedance of the fault it assumes (p.u.): a bolted fault, the one that trips a line at once
+FAULT_Z = 1e-5
 #: the EMF states, in the order of the EMF Jacobian's batched rows
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 
@@ -171,14 +189,16 @@ class DAE(_KalmanBase):
     machines at the voltages last estimated while an injection is on; False: at the network's),
     ``adapt_g`` (estimate the balance noise's scale from the stream itself, :meth:`_adapt_noise`;
     ``q_g`` is then its starting value), ``adapt_r`` (estimate R's scale per channel kind the same
-    way) and ``g_memory`` (those estimates' memory, frames).
+    way), ``g_memory`` (those estimates' memory, frames) and ``infer_fault`` (when a line is opened
+    after a disturbance it was not told of, re-estimate the frames since the disturbance began with
+    a fault on that line, placed where it best predicts the PMUs: :meth:`_reconstruct_fault`).
     """
 
     name = "dae"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
                  huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02,
-                 adapt_g=True, adapt_r=False, g_memory=250):
+                 adapt_g=True, adapt_r=False, g_memory=250, infer_fault=True):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -195,6 +215,7 @@ class DAE(_KalmanBase):
         self.adapt_g = adapt_g
         self.adapt_r = adapt_r
         self.g_memory = g_memory
+        self.infer_fault = infer_fault
 
     def _rules(self):
         return self._model_rules() + [
@@ -206,6 +227,7 @@ class DAE(_KalmanBase):
             ("adapt_g", isinstance(self.adapt_g, (bool, np.bool_)), "True or False"),
             ("adapt_r", isinstance(self.adapt_r, (bool, np.bool_)), "True or False"),
             ("g_memory", in_range(self.g_memory, 1), "a number >= 1 [frames]"),
+            ("infer_fault", isinstance(self.infer_fault, (bool, np.bool_)), "True or False"),
         ]
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
@@ -256,7 +278,7 @@ class DAE(_KalmanBase):
         return {"q_g": float(self.q_g), "huber_c": float(self.huber_c), "iterations": int(self.iterations),
                 "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages),
                 "adapt_g": bool(self.adapt_g), "adapt_r": bool(self.adapt_r),
-                "g_memory": float(self.g_memory)}
+                "g_memory": float(self.g_memory), "infer_fault": bool(self.infer_fault)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
@@ -278,9 +300,27 @@ class DAE(_KalmanBase):
                 "g_factor": 1.0, "r_factor": np.ones(4), "g_stats": None, "g_hold": False,
                 "g_sums": (np.full(5, ADAPT_PRIOR), np.full(5, ADAPT_PRIOR)),
                 # the EKF's disturbance test runs when the fault is not told (events breakers or none)
-                "handling": not (events is not None and events.knows_fault)}
+                "handling": not (events is not None and events.knows_fault),
+                # infer_fault: what it is told, a pending disturbance (the state before its first frame and
+                # the frames since: _remember), and the PMU innovations' chi-square of a candidate's frames
+                "events": events, "pending": None, "fit": None}
 
     def _frame(self, state, z_t):
+        """One frame: a re-estimation of the frames since a disturbance began where this frame
+        holds the opening of a line after it (:meth:`_reconstruct_fault`), else
+        :meth:`_frame_alone`; then the reconstruction's memory."""
+        if self.infer_fault and state["handling"] and state["failure"] is None:
+            found = self._reconstruct_fault(state, z_t)
+            if found is not None:
+                return found
+        remember = self.infer_fault and state["handling"]
+        before = self._snapshot(state) if remember and state["pending"] is None else None
+        st, out = yield from self._frame_alone(state, z_t)
+        if remember:
+            self._remember(before, st, z_t)
+        return st, out
+
+    def _frame_alone(self, state, z_t):
         st = dict(state)
         if st["failure"] is not None:
             st["k"] += 1
@@ -304,6 +344,8 @@ class DAE(_KalmanBase):
                 FPF = F @ st["P"] @ F.T
                 st["y"], st["P"] = y1, FPF + (self._q_disturbance() if st["injection"] else np.diag(self.q_**2))
             v = (yield (proc, "network", st["y"][None, : proc.nx], t))[0]
+            if st["fit"] is not None:  # a fault hypothesis is being scored (_reconstruct_fault)
+                st["fit"] = st["fit"] + self._innovation_chi2(proc, st["y"], v, z, t)
             disturbed = False
             if st["handling"] and st["k"] > 0:  # the test's own rules decide; this only skips its model calls
                 disturbed = yield from self._chi2_disturbed(st, proc, z, t)
@@ -326,7 +368,8 @@ class DAE(_KalmanBase):
                 st["P"] = st["P"] + np.diag((REANCHOR * self.p0_) ** 2)
             st["n_injection"] += int(st["injection"])
             st["g_hold"] = False
-            if (self.adapt_g or self.adapt_r) and st["k"] > 0 and not (st["injection"] or was or disturbed):
+            if ((self.adapt_g or self.adapt_r) and st["k"] > 0 and not (st["injection"] or was or disturbed)
+                    and st["fit"] is None):  # a fault hypothesis's frames say nothing of the model's mismatch
                 self._adapt_noise(st)
             st["u"] = u
             if not st["injection"] and rows:  # the divergence watch judges the frames the model explains
@@ -343,6 +386,105 @@ class DAE(_KalmanBase):
         out = self._outputs_at(st, proc, st["u"][:nb] + 1j * st["u"][nb:])
         st["k"] += 1
         return st, out
+
+    # ---- a fault nobody told of, reconstructed when its line opens ------------------------------------
+    def _remember(self, before, st, z):
+        """After a frame: the first frame with an injection or a disturbance starts a *pending*
+        disturbance, kept with the state before it (``before``, a copy without these keys) and this
+        frame's z; the frames after it join it whether flagged or not (at one PMU a fault's frames
+        are not all flagged), until ``FAULT_MAX_FRAMES`` have passed or a breaker operation ends it."""
+        if st["failure"] is not None:
+            st["pending"] = None
+        elif st["pending"] is not None:
+            start, frames = st["pending"]
+            st["pending"] = (start, frames + [np.asarray(z, dtype=float).copy()])
+            if len(frames) + 1 > FAULT_MAX_FRAMES:
+                st["pending"] = None
+        elif st["injection"]:
+            st["pending"] = (before, [np.asarray(z, dtype=float).copy()])
+
+    @staticmethod
+    def _snapshot(st):
+        """The state as it is, without the pending disturbance: a shallow copy, since a frame puts new
+        arrays in its state and never writes into the old ones (a reconstruction starts from it)."""
+        return {k: v for k, v in st.items() if k != "pending"}
+
+    def _reconstruct_fault(self, state, z_t):
+        """Where this frame holds a breaker operation it is told of (a line opened at t_op) and a
+        disturbance is pending (:meth:`_remember`), its first frame the one after t_q: protection
+        opens a line because it carries a fault. So it re-estimates the frames after t_q as if told
+        of a bolted fault (``FAULT_Z``) on that line from t_q to t_op, at each place of
+        ``FAULT_LOCATIONS`` and then nearer the best (:meth:`_fault_places`: 13 places in all), and
+        goes on from the place whose frames predict the PMUs best: the least sum of the innovations'
+        chi-square at the network's voltages, under the designer's R (the prediction-error form of
+        the likelihood, its log-determinant left out). Returns (state, output) of this frame, or None
+        where there is nothing to reconstruct. The frames before this one keep the estimates they
+        streamed; only this frame's and the later ones change. The inception t_q is the frame
+        before the first flagged one: exact where a fault starts on a frame, up to one frame early
+        otherwise."""
+        events, pending = state["events"], state["pending"]
+        t = state["k"] * self.dt_
+        ops = [op for op in (events.breakers if events is not None else ())
+               if t - self.dt_ + EPS_T < op.t <= t + EPS_T]
+        if pending is None or not ops or state["k"] == 0:
+            return None
+        op = ops[0]
+        start, frames = pending
+        t_q = (start["k"] - 1) * self.dt_
+        frames = list(frames) + [np.asarray(z_t, dtype=float)]
+        best = None
+        tried = {}
+        for loc in self._fault_places(tried):
+            told = dataclasses.replace(events, _segments=(
+                (0.0, Topology()),
+                (t_q, Topology(fault=Fault(branch=op.line, location=loc, z_pu=FAULT_Z))),
+                (op.t, Topology(outages=frozenset({op.line})))))
+            st = self.init_state(told)
+            st.update({k: v for k, v in start.items() if k not in ("proc", "Y", "Yri", "patterns", "handling",
+                                                                   "events")})
+            st["fit"], st["handling"] = 0.0, False
+            for z in frames:
+                # served here, by the hypothesis's own process, not yielded: in lockstep the batch
+                # serves each kind of call at the time its first request gives, and these frames
+                # are the past ones, not the frame the streams beside it are at
+                st, out = run_frame(self._frame_alone(st, z))
+            ok = st["failure"] is None and np.isfinite(st["fit"])
+            tried[loc] = st["fit"] if ok else np.inf
+            if ok and (best is None or st["fit"] < best[0]):
+                best = (st["fit"], st, out, loc)
+        if best is None:
+            return None
+        _, st, out, loc = best
+        # from here on: the hypothesis's network (its later topologies are what it was told), the
+        # disturbance rules back on for what may come, and no second reconstruction of this one
+        st.update({"fit": None, "handling": True, "events": events, "pending": None,
+                   "fault_found": (op.line, loc, t_q, op.t)})
+        return st, out
+
+    @staticmethod
+    def _fault_places(tried):
+        """The places tried along the line, a generator over ``tried`` ({place: fit}, filled by the
+        caller): ``FAULT_LOCATIONS``, then the best one's neighbours at half and a quarter of their
+        spacing (0.05, 0.025), each once."""
+        yield from FAULT_LOCATIONS
+        step = FAULT_LOCATIONS[1] - FAULT_LOCATIONS[0]
+        for _ in range(2):
+            step /= 2
+            best = min(tried, key=tried.get)
+            for loc in (round(best - step, 6), round(best + step, 6)):
+                if 0.0 < loc < 1.0 and loc not in tried:
+                    yield loc
+
+    def _innovation_chi2(self, proc, y, v, z, t):
+        """The PMU rows' chi-square at the prior y and the network's voltages v from it (z - h by
+        the designer's R, angles wrapped): how well the hypothesis predicts this frame."""
+        keep = self._usable_channels(z)
+        if not keep.size:
+            return 0.0
+        r = z[keep] - self._pmu_h(proc, y, v, proc.segment_before(t))[keep]
+        theta = ((keep % 3) == 1) & (keep < proc.m3)
+        r[theta] = _wrap_deg(r[theta])
+        return float(np.sum(r**2 / self.r_[keep] ** 2))
 
     # ---- the residuals and their Jacobian -------------------------------------------------------------
     def residuals(self, st, proc, s, z, keep, t):
@@ -499,8 +641,8 @@ class DAE(_KalmanBase):
             P[:, :nx] = 0.0
         # the PMU rows' noise: R times the stream's factor of each channel kind (V, theta, f, current)
         group = np.where(keep < proc.m3, keep % 3, 3)
-        r_design = self.r_[keep] ** 2
-        r2 = r_design * st["r_factor"][group]
+        r2_kind = self.r_[keep] ** 2 * st["r_factor"][group]
+        r2 = r2_kind
         sg2 = self.sigma_g_**2 * self._factor_in_use(st)
         s = self._start(proc, s_pr, z, keep)
         mp = keep.size
@@ -510,7 +652,7 @@ class DAE(_KalmanBase):
         for it in range(int(self.iterations)):
             r, g = self.residuals(st, proc, s, z, keep, t)
             if cur.size:  # a terminal whose current the model's branch does not explain (a fault on it)
-                r2 = r_design * st["r_factor"][group]
+                r2 = r2_kind.copy()
                 r2[cur] /= self._current_weights(r[cur], r2[cur], term)[term]
             rows, cols, vals, shape = self._jacobian_triplets(st, proc, s, keep, t)
             pattern = self._pattern(st, proc, t, keep, rows, cols, shape)
@@ -537,7 +679,8 @@ class DAE(_KalmanBase):
         if self.adapt_g or self.adapt_r:
             st["g_stats"] = self._group_redundancy(L, a, np.concatenate([r2, sg2 / w, sg2 / w]),
                                                    np.concatenate([group, np.full(2 * w.size, 4)]),
-                                                   np.concatenate([np.ones(mp, bool), w >= 1.0, w >= 1.0]))
+                                                   np.concatenate([np.ones(mp, bool), w >= 1.0, w >= 1.0]),
+                                                   first=0 if self.adapt_r else mp)
         r, g = self.residuals(st, proc, s, z, keep, t)
         w = self._weights(g, var_x, sg2)
         st["w"] = w
@@ -621,7 +764,7 @@ class DAE(_KalmanBase):
         return np.minimum(1.0, self.huber_c / np.maximum(rho, 1e-300))
 
     @staticmethod
-    def _group_redundancy(L, a, W, group, use):
+    def _group_redundancy(L, a, W, group, use, first=0):
         """(sum of e_i^2 / W_i, sum of redundancy numbers) per group of rows (5,: the PMU rows' V,
         theta, f and current rows, the balance rows), over the rows ``use``, from the last
         Gauss-Newton step's factor L of S = J P^- J' + W, a = S^-1 nu and W (m,) that step's noise
@@ -634,12 +777,15 @@ class DAE(_KalmanBase):
         estimated together because they compete for one residual: a balance noise estimated alone
         grew where the PMUs' R was too small for their noise (the paper's alpha noise, drawn per
         scenario, against an R from the training data). ``use``: False for a down-weighted bus's
-        rows (an injection says nothing about the noise of the others)."""
+        rows (an injection says nothing about the noise of the others). ``first``: only rows from
+        this one on are counted (the balance rows, ``mp``, when R's factors are not estimated): the
+        diagonal of S^-1 there needs only L's trailing block, as column j of L^-1 is zero above row j."""
         m = L.shape[0]
-        inv = scipy.linalg.solve_triangular(L, np.eye(m), lower=True, check_finite=False)
-        s_inv = np.einsum("ij,ij->j", inv, inv)  # the diagonal of S^-1 = L^-T L^-1
-        num = np.bincount(group[use], weights=(W * a**2)[use], minlength=5)
-        den = np.bincount(group[use], weights=(W * s_inv)[use], minlength=5)
+        inv = scipy.linalg.solve_triangular(L[first:, first:], np.eye(m - first), lower=True, check_finite=False)
+        s_inv = np.einsum("ij,ij->j", inv, inv)  # the diagonal of S^-1 = L^-T L^-1, rows first..m
+        sel = use[first:]
+        num = np.bincount(group[first:][sel], weights=(W * a**2)[first:][sel], minlength=5)
+        den = np.bincount(group[first:][sel], weights=(W[first:] * s_inv)[sel], minlength=5)
         return num, den
 
     @staticmethod

@@ -80,6 +80,43 @@ def test_the_faulted_buses_weights_drop_during_a_fault_it_is_not_told_of():
     assert dae["l2rel"] < ekf["l2rel"] and dae["l2rel_V"] < 0.5 < ekf["l2rel_V"], (dae["l2rel"], ekf["l2rel"])
 
 
+def test_a_tripped_line_is_read_as_a_fault_on_it_and_the_frames_since_re_estimated():
+    """infer_fault: told only that 16-17 opened at 0.52 s, with two PMUs (16, 39) and C37.118 errors,
+    it places a bolted fault on 16-17 from the frame before the disturbance it saw (0.40 s) to the
+    opening, near where it was (0.4 of the line), and after clearing it is much closer to the truth
+    than without: within twice the error of the estimator told the fault itself. The frames before
+    the opening keep what they streamed; a fault cleared without a line opening (nothing told) is
+    left alone."""
+    layout = (16, 39)
+    X, Z, problem = _stream(layout, PMUModel(error_model="c37.118"), 2.0, "c37.118")
+    kinds = [n.split("_")[0] for n in problem.variables]
+    after = slice(27, None)  # the samples after the opening (0.52 s, frame 26)
+
+    def run(level, **kw):
+        est = DAE(**kw).fit(problem)
+        state, out = est.init_state(EventInfo.from_scenario(FAULT, level)), []
+        for z in Z[0]:
+            state, x = est.step(state, z)
+            out.append(x)
+        err = summary(X[:, after], np.array(out)[None, after], problem.variables, kinds)["l2rel"]
+        return state, np.array(out), err
+
+    st, out, err = run("breakers")
+    _, out_off, err_off = run("breakers", infer_fault=False)
+    _, _, err_told = run("oracle")
+    line, loc, t_q, t_op = st["fault_found"]
+    assert line == "16-17" and abs(t_q - 0.4) < 1e-9 and abs(t_op - 0.52) < 1e-9, st["fault_found"]
+    assert abs(loc - 0.4) <= 0.1, st["fault_found"]
+    assert err < 0.5 * err_off and err < 2.0 * err_told, (err, err_off, err_told)
+    np.testing.assert_array_equal(out[:26], out_off[:26])
+    untripped = Scenario(fault=FAULT.fault, t_fault=0.4, t_clear=0.52, trip=False)
+    Xu = simulate(problem.grid, [untripped], duration=1.0).full_state()
+    Zu, _ = measure(Xu, problem.variables, layout, PMUModel(error_model="c37.118"), seed=0)
+    told = [EventInfo.from_scenario(untripped, "breakers")]
+    np.testing.assert_array_equal(DAE().fit(problem).run_streams(Zu, told).X,
+                                  DAE(infer_fault=False).fit(problem).run_streams(Zu, told).X)
+
+
 def test_its_jacobian_matches_finite_differences(ieee39, dae_residual_differences):
     """J = -dr/ds (PMU rows, the balance with ZIP loads, during a fault) against central differences."""
     model = GridModel(ieee39, load_model=(0.4, 0.3, 0.3))
@@ -173,6 +210,28 @@ def test_the_pmu_noise_factors_grow_where_the_pmus_are_noisier_than_r_says():
     assert err[True] < 0.7 * err[False], err
 
 
+def test_the_balance_rows_redundancy_needs_only_the_factors_trailing_block():
+    """_group_redundancy from row ``first`` on (the balance rows, when R's factors are not
+    estimated) equals the full computation's sums for those groups, and both equal the diagonal
+    of the explicit inverse of S."""
+    import scipy.linalg
+
+    rng = np.random.default_rng(3)
+    m, first = 40, 15
+    A = rng.normal(size=(m, m))
+    S = A @ A.T + m * np.eye(m)
+    L = scipy.linalg.cholesky(S, lower=True)
+    a, W = rng.normal(size=m), rng.uniform(0.5, 2.0, m)
+    group = np.concatenate([rng.integers(0, 4, first), np.full(m - first, 4)])
+    use = rng.uniform(size=m) > 0.3
+    num, den = DAE._group_redundancy(L, a, W, group, use)
+    num_b, den_b = DAE._group_redundancy(L, a, W, group, use, first=first)
+    assert np.isclose(num_b[4], num[4], rtol=1e-12) and np.isclose(den_b[4], den[4], rtol=1e-12)
+    assert (num_b[:4] == 0).all() and (den_b[:4] == 0).all()
+    tail = use & (group == 4)
+    assert np.isclose(den[4], np.sum((W * np.diag(np.linalg.inv(S)))[tail]), rtol=1e-10)
+
+
 def test_a_fault_nobody_told_of_does_not_move_the_balance_noise_estimate():
     """Told only the breaker operation: the frames with an injection on (the fault) and the one after
     leave the factor as it was, and those frames solve with at least the prior's noise."""
@@ -197,7 +256,8 @@ def test_contract():
 
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
-                                          ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1), ("g_memory", 0.5)])
+                                          ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1),
+                                          ("g_memory", 0.5), ("infer_fault", "yes")])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)
