@@ -5,7 +5,8 @@
 NEW and OLD are results folders (``dsebench run --out``, or ``dsebench archive unpack``) holding
 cells of the same estimator label in the same worlds. For each (world, layout) they share, the
 test scenarios are split into those whose fault was cleared by opening its line (the breaker
-operation a ``breakers`` world tells) and those cleared without (nothing told). Per group: how
+operation a ``breakers`` world tells) and those cleared without (nothing told), as the paper
+dataset's scenario table says (the dataset of the realistic and paper suites). Per group: how
 many scenarios NEW scores lower or higher than OLD by more than 0.1 % (a change below it is
 rounding between codes), the median ratio NEW/OLD, the lost tracks of each, and per phase the
 mean per-scenario ℓ2,rel of each. It was written for the DAE estimator's fault reconstruction
@@ -15,7 +16,6 @@ mean per-scenario ℓ2,rel of each. It was written for the DAE estimator's fault
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -25,21 +25,14 @@ from tabulate import tabulate
 from dsebench.bench import runner
 from dsebench.bench.metrics import LOST_RATIO
 
+from angle_turns import cells_table, same_world
+
 PHASES = ("fault_on", "first_second", "settled")
 
 
-def cells(folder: Path, label: str) -> dict:
-    """{(simulator, mismatch, events, layout): per-scenario table indexed by (scenario, phase)}."""
-    out = {}
-    for path in sorted((folder / "cells").glob("*.json")):
-        cell = json.loads(path.read_text())
-        if cell["estimator"] != label:
-            continue
-        table = folder / "scores" / f"{path.stem}.parquet"
-        if table.exists():
-            key = (cell["simulator"], cell["mismatch"], cell["events"], cell["layout"])
-            out[key] = pd.read_parquet(table).set_index(["scenario", "phase"])
-    return out
+def scores(folder: Path, key: str) -> pd.DataFrame:
+    """A cell's per-scenario table (``OUT/scores/KEY.parquet``), indexed by (scenario, phase)."""
+    return pd.read_parquet(folder / runner.SCORES / f"{key}.parquet").set_index(["scenario", "phase"])
 
 
 def main(argv=None) -> None:
@@ -49,19 +42,25 @@ def main(argv=None) -> None:
     ap.add_argument("--estimator", default="DAE", help="the cells' estimator label (default DAE)")
     ap.add_argument("--markdown", type=Path, help="also write the table to this file")
     args = ap.parse_args(argv)
-    new, old = cells(args.new, args.estimator), cells(args.old, args.estimator)
-    shared = sorted(set(new) & set(old), key=lambda k: (str(k[:3]), k[3]))
-    if not shared:
+    new, old = cells_table(args.new), cells_table(args.old)
+    new, old = new[new["estimator"] == args.estimator], old[old["estimator"] == args.estimator]
+    pairs = []
+    for _, cell in new.sort_values("layout").iterrows():
+        hit = old[same_world(old, cell)]
+        if len(hit):
+            pairs.append((cell, scores(args.new, cell["key"]), scores(args.old, hit["key"].iloc[0])))
+    if not pairs:
         raise SystemExit(f"no {args.estimator} cell of one world and layout in both {args.new} and {args.old}")
     scenarios = runner.dataset_for({"preset": "paper"}).scenario_list()
     rows = []
-    for key in shared:
-        a, b = old[key].xs("all", level="phase"), new[key].xs("all", level="phase")
+    for cell, new_t, old_t in pairs:
+        a, b = old_t.xs("all", level="phase"), new_t.xs("all", level="phase")
         b = b.loc[a.index]
         tripped = np.array([bool(scenarios[int(i)].trip) for i in a.index])
         ratio = (b["l2rel"] / a["l2rel"]).to_numpy()
         for name, sel in (("line opened", tripped), ("no line opened", ~tripped)):
-            row = {"world": f"{key[0]}, m={key[1]:g}, {key[2]}", "layout": key[3], "faults": name,
+            row = {"world": f"{cell['simulator']}, m={float(cell['mismatch']):g}, {cell['events']}",
+                   "layout": cell["layout"], "faults": name,
                    "n": int(sel.sum()), "lower": int((ratio[sel] < 0.999).sum()),
                    "higher": int((ratio[sel] > 1.001).sum()),
                    "median ratio": round(float(np.median(ratio[sel])), 3) if sel.any() else float("nan"),
@@ -69,7 +68,7 @@ def main(argv=None) -> None:
                                      f"{int((b['ratio'].to_numpy()[sel] >= LOST_RATIO).sum())}"}
             ids = a.index[sel]
             for phase in PHASES:
-                po, pn = old[key].xs(phase, level="phase"), new[key].xs(phase, level="phase")
+                po, pn = old_t.xs(phase, level="phase"), new_t.xs(phase, level="phase")
                 row[phase] = (f"{po.loc[po.index.intersection(ids), 'l2rel'].mean():.3f} → "
                               f"{pn.loc[pn.index.intersection(ids), 'l2rel'].mean():.3f}")
             rows.append(row)
