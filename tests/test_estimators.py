@@ -351,6 +351,16 @@ def test_window_kernel_tanh_is_within_a_few_float32_ulp():
     assert np.isnan(window_kernel.tanh(np.array([np.nan]))).all()  # not optimised into a number
 
 
+def test_window_kernels_jitted_functions_are_cachable_across_processes():
+    """numba keys a closure's on-disk cache entry by its pickled cells, and a jitted function among
+    them pickles differently in every process: a kernel defined as a closure was compiled anew by
+    every process (7-15 s). Module-level functions with no cells are found again."""
+    from dsebench.estimators import window_kernel_jit
+
+    for f in (window_kernel_jit.forward, window_kernel_jit.tanh_array, window_kernel_jit.tanh):
+        assert f.py_func.__closure__ is None and f._cache.__class__.__name__ == "FunctionCache", f
+
+
 @pytest.mark.parametrize("layers, sizes, recurrent", [(1, (16,), True), (2, (350, 400), True), (3, (), True),
                                                       (0, (350, 400), False)])
 def test_window_kernel_equals_the_torch_network(layers, sizes, recurrent):
