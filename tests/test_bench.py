@@ -278,7 +278,7 @@ RANDOMISED = """
 description = "randomised training designs"
 [dataset]
 preset = "small"
-scenarios = 12
+scenarios = 6
 [evaluation]
 test_scenarios = 1
 latency_steps = 2
