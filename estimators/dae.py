@@ -67,8 +67,15 @@ Told the breakers, a line that opens after a disturbance is read as the end of a
 carries a fault. At the frame of the opening it re-estimates the frames since the disturbance was
 first flagged as if told of a bolted fault on that line from then to the opening, at 13 places
 along it, and goes on from the place whose frames predict the PMUs best. Only the opening's frame
-and the later ones change; a fault cleared with no line opened is told of by nothing and stays
-unreconstructed.
+and the later ones change.
+
+A fault cleared with no line opened is told of by nothing. Where a disturbance has lasted
+``SEARCH_WAIT`` frames with no breaker operation (``search_lines``; :meth:`DAE._search_fault`), the
+frames since are re-estimated under faults tried on every line in service, their places and their
+clearing times narrowed in stages (about 130 hypotheses), and the estimator goes on from the one
+whose frames predict the PMUs best, where it explains the disturbance (its chi-square at most
+``SEARCH_ACCEPT`` = 0.1 of the frames' chi-square with no fault); otherwise the stream goes on as it
+was.
 
 Jacobians: the PMU rows and Y are analytic; E'' is linear in the fluxes (their columns are exact
 unit differences, all machines at once) and dE''/d delta = j E''; the ZIP currents by forward
@@ -93,7 +100,7 @@ import scipy.sparse
 from dsebench.grid_models.dynamics import Fault, Topology
 
 from .base import in_range
-from .events import as_event_info
+from .events import EventInfo, as_event_info
 from .grid_process import EPS_T, GridProcess, _wrap_deg, _wrap_rad
 from .kalman import NIS_WINDOW, PLAUSIBLE, REANCHOR, _KalmanBase
 from .kalman_core import CovarianceError, cho_nis, repair_covariance
@@ -123,6 +130,20 @@ FAULT_LOCATIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 FAULT_MAX_FRAMES = 25
 #: the impedance of the fault it assumes (p.u.): a bolted fault, the one that trips a line at once
 FAULT_Z = 1e-5
+#: ``search_lines``: a disturbance that no breaker operation has ended this many frames after its
+#: first flagged one (0.3 s, longer than any clearing) is searched for as a fault cleared with no
+#: line opened, first on every line at its middle for these clearing times (s), then at
+#: ``FAULT_LOCATIONS`` on the ``SEARCH_LINES`` best lines at their best time, then the best place at
+#: every time of ``SEARCH_FINE_DURATIONS`` (one a frame, up to 0.2 s), then at +-0.05 of that place
+SEARCH_WAIT = 15
+SEARCH_DURATIONS = (0.04, 0.1, 0.16)
+SEARCH_LINES = 3
+SEARCH_FINE_DURATIONS = tuple(round(0.02 * k, 2) for k in range(1, 11))
+#: the found fault is kept only where it explains the disturbance: the sum of its frames' chi-square at
+#: most this share of the sum with no fault (the same frames re-estimated without one). In an
+#: experiment on 8 validation faults at 1 PMU and 5 at 3 PMUs the hypotheses that helped scored
+#: 0.0005 to 0.07 of it and those that hurt 0.11 to 0.25
+SEARCH_ACCEPT = 0.1
 #: the EMF states, in the order of the EMF Jacobian's batched rows
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 
@@ -198,7 +219,7 @@ class DAE(_KalmanBase):
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
                  huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02,
-                 adapt_g=True, adapt_r=False, g_memory=250, infer_fault=True):
+                 adapt_g=True, adapt_r=False, g_memory=250, infer_fault=True, search_lines=True):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -216,6 +237,7 @@ class DAE(_KalmanBase):
         self.adapt_r = adapt_r
         self.g_memory = g_memory
         self.infer_fault = infer_fault
+        self.search_lines = search_lines
 
     def _rules(self):
         return self._model_rules() + [
@@ -228,6 +250,7 @@ class DAE(_KalmanBase):
             ("adapt_r", isinstance(self.adapt_r, (bool, np.bool_)), "True or False"),
             ("g_memory", in_range(self.g_memory, 1), "a number >= 1 [frames]"),
             ("infer_fault", isinstance(self.infer_fault, (bool, np.bool_)), "True or False"),
+            ("search_lines", isinstance(self.search_lines, (bool, np.bool_)), "True or False"),
         ]
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
@@ -307,13 +330,16 @@ class DAE(_KalmanBase):
 
     def _frame(self, state, z_t):
         """One frame: a re-estimation of the frames since a disturbance began where this frame
-        holds the opening of a line after it (:meth:`_reconstruct_fault`), else
-        :meth:`_frame_alone`; then the reconstruction's memory."""
-        if self.infer_fault and state["handling"] and state["failure"] is None:
-            found = self._reconstruct_fault(state, z_t)
+        holds the opening of a line after it (:meth:`_reconstruct_fault`) or where no line has
+        opened ``SEARCH_WAIT`` frames after it (:meth:`_search_fault`), else :meth:`_frame_alone`;
+        then the reconstruction's memory."""
+        if state["handling"] and state["failure"] is None:
+            found = self._reconstruct_fault(state, z_t) if self.infer_fault else None
+            if found is None and self.search_lines:
+                found = self._search_fault(state, z_t)
             if found is not None:
                 return found
-        remember = self.infer_fault and state["handling"]
+        remember = (self.infer_fault or self.search_lines) and state["handling"]
         before = self._snapshot(state) if remember and state["pending"] is None else None
         st, out = yield from self._frame_alone(state, z_t)
         if remember:
@@ -435,31 +461,119 @@ class DAE(_KalmanBase):
         best = None
         tried = {}
         for loc in self._fault_places(tried):
-            told = dataclasses.replace(events, _segments=(
+            fit, st, out = self._replay(start, frames, events, (
                 (0.0, Topology()),
                 (t_q, Topology(fault=Fault(branch=op.line, location=loc, z_pu=FAULT_Z))),
-                (op.t, Topology(outages=frozenset({op.line})))))
-            st = self.init_state(told)
-            st.update({k: v for k, v in start.items() if k not in ("proc", "Y", "Yri", "patterns", "handling",
-                                                                   "events")})
-            st["fit"], st["handling"] = 0.0, False
-            for z in frames:
-                # served here, by the hypothesis's own process, not yielded: in lockstep the batch
-                # serves each kind of call at the time its first request gives, and these frames
-                # are the past ones, not the frame the streams beside it are at
-                st, out = run_frame(self._frame_alone(st, z))
-            ok = st["failure"] is None and np.isfinite(st["fit"])
-            tried[loc] = st["fit"] if ok else np.inf
-            if ok and (best is None or st["fit"] < best[0]):
-                best = (st["fit"], st, out, loc)
+                (op.t, Topology(outages=frozenset({op.line}))), *self._told_after(events, op.t)))
+            tried[loc] = fit
+            if np.isfinite(fit) and (best is None or fit < best[0]):
+                best = (fit, st, out, loc)
         if best is None:
             return None
         _, st, out, loc = best
-        # from here on: the hypothesis's network (its later topologies are what it was told), the
-        # disturbance rules back on for what may come, and no second reconstruction of this one
-        st.update({"fit": None, "handling": True, "events": events, "pending": None,
-                   "fault_found": (op.line, loc, t_q, op.t)})
-        return st, out
+        return self._go_on(st, events, (op.line, loc, t_q, op.t)), out
+
+    def _candidate_lines(self, events):
+        """The lines a fault cleared with no line opened is searched on: every line of the design
+        model in service and not out in the configuration it is told of, transformers left out."""
+        m = self.filter_model_
+        out = set(events.outages)
+        return [name for name, b in zip(m.branch_names, m.case.branches)
+                if b.in_service and not b.transformer and name not in out]
+
+    @staticmethod
+    def _told_after(events, t):
+        """The topologies it is told of that begin after t (later breaker operations): a
+        hypothesis's network goes on to them as the stream's would."""
+        return [(t0, topo) for t0, topo in events.segments() if t0 > t + EPS_T]
+
+    def _replay(self, start, frames, events, segments):
+        """The frames z of a pending disturbance re-estimated from the state ``start`` as if told of
+        the topologies ``segments``: (the PMU innovations' chi-square summed over them, inf where the
+        hypothesis diverged; the state after the last; its output)."""
+        st = self.init_state(dataclasses.replace(events, _segments=tuple(segments)))
+        st.update({k: v for k, v in start.items() if k not in ("proc", "Y", "Yri", "patterns", "handling",
+                                                               "events")})
+        st["fit"], st["handling"] = 0.0, False
+        out = None
+        for z in frames:
+            # served here, by the hypothesis's own process, not yielded: in lockstep the batch
+            # serves each kind of call at the time its first request gives, and these frames
+            # are the past ones, not the frame the streams beside it are at
+            st, out = run_frame(self._frame_alone(st, z))
+        ok = st["failure"] is None and np.isfinite(st["fit"])
+        return (st["fit"] if ok else np.inf), st, out
+
+    @staticmethod
+    def _go_on(st, events, found):
+        """The chosen hypothesis's state, to go on from: its network (its later topologies are what
+        it was told), the disturbance rules back on for what may come, and no second reconstruction
+        of this disturbance."""
+        st.update({"fit": None, "handling": True, "events": events, "pending": None, "fault_found": found})
+        return st
+
+    def _search_fault(self, state, z_t):
+        """Where a disturbance is pending (:meth:`_remember`) and has lasted ``SEARCH_WAIT`` frames
+        with no breaker operation in them or in the ``FAULT_MAX_FRAMES`` before, a fault cleared
+        with no line opened: the frames since t_q (the frame before its first flagged one) are
+        re-estimated as if told of a bolted fault on a line from t_q to a clearing time, the line,
+        the place and the time searched in stages (see
+        ``SEARCH_WAIT``): every line in service that is not a transformer, at its middle; the best
+        lines along them; the best place's clearing time; its neighbours. It goes on from the
+        hypothesis with the least sum of the innovations' chi-square (designer's R), where that sum
+        is at most ``SEARCH_ACCEPT`` of the sum that the frames re-estimated with no fault give; else
+        returns None, and the stream goes on as it was. Returns (state, output) of this frame, or
+        None."""
+        pending = state["pending"]
+        if pending is None or state["k"] == 0 or len(pending[1]) != SEARCH_WAIT:
+            return None
+        events = state["events"] if state["events"] is not None else EventInfo("none")
+        start, frames = pending
+        t_q = (start["k"] - 1) * self.dt_
+        t = state["k"] * self.dt_
+        if any(t_q - FAULT_MAX_FRAMES * self.dt_ - EPS_T < op.t <= t + EPS_T for op in events.breakers):
+            # a line opened since, or shortly before (its own transient): the fault is the tripped
+            # one's (infer_fault), not one cleared with no line opened
+            return None
+        frames = list(frames) + [np.asarray(z_t, dtype=float)]
+        lines = self._candidate_lines(events)
+        fits, best = {}, [None]
+
+        def score(line, loc, dur):
+            key = (line, round(loc, 6), round(dur, 6))
+            if key not in fits:
+                fit, st, out = self._replay(start, frames, events, (
+                    (0.0, Topology()),
+                    (t_q, Topology(fault=Fault(branch=line, location=key[1], z_pu=FAULT_Z))),
+                    (t_q + key[2], Topology()), *self._told_after(events, t)))
+                fits[key] = fit
+                if np.isfinite(fit) and (best[0] is None or fit < best[0][0]):
+                    best[0] = (fit, st, out, key)
+            return fits[key]
+
+        for line in lines:
+            for dur in SEARCH_DURATIONS:
+                score(line, 0.5, dur)
+        by_line = {}
+        for (line, _, dur), fit in fits.items():
+            by_line[line] = min(by_line.get(line, (np.inf, dur)), (fit, dur))
+        for line in sorted(by_line, key=lambda ln: by_line[ln][0])[:SEARCH_LINES]:
+            for loc in FAULT_LOCATIONS:
+                score(line, loc, by_line[line][1])
+        if best[0] is None:
+            return None
+        line, loc, _ = best[0][3]
+        for dur in SEARCH_FINE_DURATIONS:
+            score(line, loc, dur)
+        line, loc, dur = best[0][3]
+        for near in (loc - 0.05, loc + 0.05):
+            if 0.0 < near < 1.0:
+                score(line, near, dur)
+        fit, st, out, (line, loc, dur) = best[0]
+        if fit > SEARCH_ACCEPT * self._replay(start, frames, events,
+                                              ((0.0, Topology()), *self._told_after(events, t)))[0]:
+            return None  # it does not explain the disturbance: no fault on a line is found
+        return self._go_on(st, state["events"], (line, loc, t_q, t_q + dur)), out
 
     @staticmethod
     def _fault_places(tried):

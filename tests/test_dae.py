@@ -113,8 +113,65 @@ def test_a_tripped_line_is_read_as_a_fault_on_it_and_the_frames_since_re_estimat
     Xu = simulate(problem.grid, [untripped], duration=1.0).full_state()
     Zu, _ = measure(Xu, problem.variables, layout, PMUModel(error_model="c37.118"), seed=0)
     told = [EventInfo.from_scenario(untripped, "breakers")]
-    np.testing.assert_array_equal(DAE().fit(problem).run_streams(Zu, told).X,
-                                  DAE(infer_fault=False).fit(problem).run_streams(Zu, told).X)
+    np.testing.assert_array_equal(DAE(search_lines=False).fit(problem).run_streams(Zu, told).X,
+                                  DAE(infer_fault=False, search_lines=False).fit(problem).run_streams(Zu, told).X)
+
+
+def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(monkeypatch):
+    """search_lines: the 16-17 fault cleared at 0.52 s with no line opened, two PMUs (16, 39), C37.118
+    errors, nothing told. SEARCH_WAIT frames after the disturbance was first flagged it tries faults
+    on the lines and keeps the one that predicts the PMUs: 16-17, from 0.40 s, cleared 0.12 s later.
+    For time the search is cut here to the 7 lines at buses 16 and 17, two clearing times, then the
+    best line only (26 hypotheses; on every line, about 130), and one fit serves every run (the
+    switches are not used by the fit). After that frame it is much closer to the truth than without
+    the search, and within twice the error of the estimator told the fault; the frames before it
+    keep what they streamed. With the search's acceptance share below any hypothesis's, nothing is
+    kept and the stream is the one without the search; a line opened since the disturbance began
+    leaves it to the tripped search."""
+    from dsebench.estimators import dae
+
+    near = ["15-16", "16-17", "16-19", "16-21", "16-24", "17-18", "17-27"]
+    monkeypatch.setattr(dae.DAE, "_candidate_lines", lambda self, events: near)
+    monkeypatch.setattr(dae, "SEARCH_DURATIONS", (0.06, 0.12))
+    monkeypatch.setattr(dae, "SEARCH_LINES", 1)
+    monkeypatch.setattr(dae, "SEARCH_FINE_DURATIONS", (0.1, 0.12, 0.14))
+    untripped = Scenario(fault=FAULT.fault, t_fault=0.4, t_clear=0.52, trip=False)
+    layout = (16, 39)
+    Xt, Zt, problem = _stream(layout, PMUModel(error_model="c37.118"), 1.4, "c37.118")
+    X = simulate(problem.grid, [untripped], duration=1.4).full_state()
+    Z, _ = measure(X, problem.variables, layout, PMUModel(error_model="c37.118"), seed=0)
+    kinds = [n.split("_")[0] for n in problem.variables]
+    est = DAE().fit(problem)
+
+    def run(level, search=True, scenario=untripped, Z=Z):
+        est.search_lines = search
+        state, out = est.init_state(EventInfo.from_scenario(scenario, level)), []
+        for z in Z[0]:
+            state, x = est.step(state, z)
+            out.append(x)
+        return state, np.array(out)
+
+    st, out = run("breakers")
+    _, out_off = run("breakers", search=False)
+    _, out_told = run("oracle")
+    line, loc, t_q, t_clear = st["fault_found"]
+    assert line == "16-17" and abs(t_q - 0.4) < 1e-9 and abs(t_clear - 0.52) < 1e-9, st["fault_found"]
+    k = round(t_q / 0.02) + 1 + dae.SEARCH_WAIT  # the frame of the search
+    np.testing.assert_array_equal(out[:k], out_off[:k])
+    after = slice(k + 1, None)
+
+    def err(out):
+        return summary(X[:, after], out[None, after], problem.variables, kinds)["l2rel"]
+
+    assert err(out) < 0.5 * err(out_off) and err(out) < 2.0 * err(out_told), (err(out), err(out_off), err(out_told))
+    monkeypatch.setattr(dae.DAE, "_candidate_lines", lambda self, events: ["16-17"])
+    monkeypatch.setattr(dae, "SEARCH_ACCEPT", 1e-12)
+    st, out_none = run("breakers")
+    assert "fault_found" not in st
+    np.testing.assert_array_equal(out_none, out_off)
+    est.infer_fault = False  # the tripped fault, its search off: this one must not take it up
+    _, out_tripped = run("breakers", scenario=FAULT, Z=Zt)
+    np.testing.assert_array_equal(out_tripped, run("breakers", search=False, scenario=FAULT, Z=Zt)[1])
 
 
 def test_its_jacobian_matches_finite_differences(ieee39, dae_residual_differences):
@@ -257,7 +314,8 @@ def test_contract():
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
                                           ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1),
-                                          ("g_memory", 0.5), ("infer_fault", "yes")])
+                                          ("g_memory", 0.5), ("infer_fault", "yes"),
+                                          ("search_lines", 1)])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)

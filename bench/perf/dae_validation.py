@@ -10,8 +10,9 @@ re-simulated on perturbed grids with seeds apart from every test world's, as ran
 builds it), told only the breaker operations, with C37.118 PMU errors: the real grid's world of the
 boards, on data no board scores; ``--mismatch 0`` is the validation split on the design model
 itself, ``--events oracle`` tells the fault, ``--alpha`` adds the paper's noise. Prints the pooled
-ℓ2,rel [%] of each setting and every scenario's, and in how many scenarios each later setting is
-better than the first. A hyperparameter default of the DAE is chosen here, never on the test split.
+ℓ2,rel [%] of each setting and every scenario's, the scenarios that lose track (the boards'
+rule, ``bench.metrics.recovery``), and in how many scenarios each later setting is better than
+the first. A hyperparameter default of the DAE is chosen here, never on the test split.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from dsebench.bench import runner
 from dsebench.bench.environment import environment
-from dsebench.bench.metrics import summary
+from dsebench.bench.metrics import noise_floor, recovery, summary
 from dsebench.bench.suite import layout_buses
 from dsebench.estimators.base import Problem
 from dsebench.estimators.dae import DAE
@@ -63,6 +64,9 @@ def main(argv=None) -> None:
     X = np.asarray(X_world[:n], dtype=np.float64)
     scen = ds.scenario_list()
     names, kinds = list(ds.variable_names), list(ds.variables["kind"])
+    # the boards' failure rule (bench.runner): lost track over the frames after clearing, with the noise floor
+    clear_frame = np.array([int(np.floor(scen[i].t_clear / (1.0 / ds.rate) + 1e-9)) + 1 for i in ids])
+    floor = noise_floor(kinds, error_model, float(case.frequency_hz))
     print(f"# {environment()['cpu']}; validation world m={args.mismatch:g}, {n} scenarios, {args.events}, "
           f"{args.noise}, alpha {args.alpha:g}; DAE {name} in {settings}")
     for lay in args.layouts.split(","):
@@ -77,7 +81,9 @@ def main(argv=None) -> None:
             X_hat = DAE(**{name: value}).fit(problem).run_streams(Z, told).X
             per.append(np.array([summary(X[i:i + 1], X_hat[i:i + 1], names, kinds)["l2rel"] for i in range(n)]))
             pooled = summary(X, X_hat, names, kinds)
-            print(f"{lay} {name}={value!s:6} pooled {pooled['l2rel']:.3f} (V class {pooled.get('l2rel_V', float('nan')):.3f})  "
+            lost = recovery(X, X_hat, clear_frame, problem.dt, floor=floor)["per_scenario"]["lost_track"]
+            print(f"{lay} {name}={value!s:6} pooled {pooled['l2rel']:.3f} (V class {pooled.get('l2rel_V', float('nan')):.3f}), "
+                  f"lost track in {int(lost.sum())} (scenarios {np.flatnonzero(lost).tolist()})  "
                   f"per scenario {np.round(per[-1], 3).tolist()}", flush=True)
         for value, p in zip(settings[1:], per[1:]):
             print(f"{lay} {name}={value} better than {name}={settings[0]} in {int((p < per[0]).sum())} of {n}",
