@@ -301,7 +301,8 @@ class DAE(_KalmanBase):
         return {"q_g": float(self.q_g), "huber_c": float(self.huber_c), "iterations": int(self.iterations),
                 "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages),
                 "adapt_g": bool(self.adapt_g), "adapt_r": bool(self.adapt_r),
-                "g_memory": float(self.g_memory), "infer_fault": bool(self.infer_fault)}
+                "g_memory": float(self.g_memory), "infer_fault": bool(self.infer_fault),
+                "search_lines": bool(self.search_lines)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):

@@ -142,6 +142,7 @@ def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(mon
     Z, _ = measure(X, problem.variables, layout, PMUModel(error_model="c37.118"), seed=0)
     kinds = [n.split("_")[0] for n in problem.variables]
     est = DAE().fit(problem)
+    assert est.fit_info()["search_lines"] is True  # recorded with the cell's other choices
 
     def run(level, search=True, scenario=untripped, Z=Z):
         est.search_lines = search
