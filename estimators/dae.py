@@ -102,7 +102,7 @@ from dsebench.grid_models.dynamics import Fault, Topology
 from .base import in_range
 from .events import EventInfo, as_event_info
 from .grid_process import EPS_T, GridProcess, _wrap_deg, _wrap_rad
-from .kalman import NIS_WINDOW, PLAUSIBLE, REANCHOR, _KalmanBase
+from .kalman import DIST_FACTOR, NIS_WINDOW, PLAUSIBLE, REANCHOR, _KalmanBase
 from .kalman_core import CovarianceError, cho_nis, repair_covariance
 from .lockstep import run_frame
 
@@ -134,16 +134,34 @@ FAULT_Z = 1e-5
 #: first flagged one (0.3 s, longer than any clearing) is searched for as a fault cleared with no
 #: line opened, first on every line at its middle for these clearing times (s), then at
 #: ``FAULT_LOCATIONS`` on the ``SEARCH_LINES`` best lines at their best time, then the best place at
-#: every time of ``SEARCH_FINE_DURATIONS`` (one a frame, up to 0.2 s), then at +-0.05 of that place
+#: every time of ``SEARCH_FINE_DURATIONS``, then at +-0.05 of that place. A clearing time says which
+#: frames see the fault: n of them for any time in [0.02 n, 0.02 (n + 1)) after the frame t_q, so
+#: each time tried is such an interval's middle, 0.02 n + 0.01 (a time on a frame would leave that
+#: frame's own sample to the convention of the network's interval that ends there): n = 1, 2, 4
+#: and 7 first (a short fault's single frames matter most), then every n from 1 to 10 (0.2 s)
 SEARCH_WAIT = 15
-SEARCH_DURATIONS = (0.04, 0.1, 0.16)
+SEARCH_DURATIONS = (0.03, 0.05, 0.09, 0.15)
 SEARCH_LINES = 3
-SEARCH_FINE_DURATIONS = tuple(round(0.02 * k, 2) for k in range(1, 11))
+SEARCH_FINE_DURATIONS = tuple(round(0.02 * n + 0.01, 2) for n in range(1, 11))
+#: last, a compass search from the best on its place and clearing time together (a nearer fault
+#: cleared sooner looks much like a farther one cleared later): these steps first (share of the
+#: line, s), each round trying the four neighbours and halving both steps where none is better, for
+#: this many rounds. Which frames see the fault is settled before it, but how long it lasted
+#: within the last of them still moves the rotors, and the frames after it show that
+SEARCH_STEPS = (0.05, 0.005)
+SEARCH_ROUNDS = 6
 #: the found fault is kept only where it explains the disturbance: the sum of its frames' chi-square at
 #: most this share of the sum with no fault (the same frames re-estimated without one). In an
 #: experiment on 8 validation faults at 1 PMU and 5 at 3 PMUs the hypotheses that helped scored
 #: 0.0005 to 0.07 of it and those that hurt 0.11 to 0.25
 SEARCH_ACCEPT = 0.1
+#: the disturbance test's threshold (``dist_factor``'s default): this many times the chi-square point
+#: where the EKF's is ``DIST_FACTOR`` (10) times it. At 1 PMU on validation the fault-on frames of
+#: three faults far from it scored 38 to 73 against the EKF's 211 and were never flagged, while
+#: the frames before a fault scored at most 4 to 10 and those after clearing up to 27 (53 in two
+#: of 20); chosen on validation at 1, 3 and 39 PMUs
+#: (``bench/perf/results/dae_search_lines_validation.log``)
+DIST_TEST_FACTOR = 2.0
 #: the EMF states, in the order of the EMF Jacobian's batched rows
 EMF_KINDS = ("delta", "psifd", "psi1d", "psi1q", "psi2q")
 
@@ -212,14 +230,18 @@ class DAE(_KalmanBase):
     ``q_g`` is then its starting value), ``adapt_r`` (estimate R's scale per channel kind the same
     way), ``g_memory`` (those estimates' memory, frames) and ``infer_fault`` (when a line is opened
     after a disturbance it was not told of, re-estimate the frames since the disturbance began with
-    a fault on that line, placed where it best predicts the PMUs: :meth:`_reconstruct_fault`).
+    a fault on that line, placed where it best predicts the PMUs: :meth:`_reconstruct_fault`),
+    ``search_lines`` (where no line opens, search every line for a fault cleared with no line
+    opened: :meth:`_search_fault`) and ``dist_factor`` (the disturbance test's threshold, times
+    the chi-square point: :meth:`_is_disturbed`).
     """
 
     name = "dae"
 
     def __init__(self, model_error=0.0, model_seed=0, substeps=2, q_scale=1.0, pmu_tf=0.05, q_g=0.02,
                  huber_c=1.345, iterations=4, v_prior=10.0, hold_voltages=True, current_error=0.02,
-                 adapt_g=True, adapt_r=False, g_memory=250, infer_fault=True, search_lines=True):
+                 adapt_g=True, adapt_r=False, g_memory=250, infer_fault=True, search_lines=True,
+                 dist_factor=DIST_TEST_FACTOR):
         # no disturbance_handling switch: the DAE form of the EKF's disturbance rules is part of this
         # estimator and runs whenever the fault is not told
         self.model_error = model_error
@@ -238,6 +260,7 @@ class DAE(_KalmanBase):
         self.g_memory = g_memory
         self.infer_fault = infer_fault
         self.search_lines = search_lines
+        self.dist_factor = dist_factor
 
     def _rules(self):
         return self._model_rules() + [
@@ -251,6 +274,8 @@ class DAE(_KalmanBase):
             ("g_memory", in_range(self.g_memory, 1), "a number >= 1 [frames]"),
             ("infer_fault", isinstance(self.infer_fault, (bool, np.bool_)), "True or False"),
             ("search_lines", isinstance(self.search_lines, (bool, np.bool_)), "True or False"),
+            ("dist_factor", in_range(self.dist_factor, 0, low_open=True),
+             "a number > 0 (times the chi-square point of the disturbance test)"),
         ]
 
     # ---- fitting: the EKF's R, Q, P0 and observability, and the balance noise ----------------------
@@ -302,7 +327,7 @@ class DAE(_KalmanBase):
                 "v_prior": float(self.v_prior), "hold_voltages": bool(self.hold_voltages),
                 "adapt_g": bool(self.adapt_g), "adapt_r": bool(self.adapt_r),
                 "g_memory": float(self.g_memory), "infer_fault": bool(self.infer_fault),
-                "search_lines": bool(self.search_lines)}
+                "search_lines": bool(self.search_lines), "dist_factor": float(self.dist_factor)}
 
     # ---- streaming --------------------------------------------------------------------------------
     def init_state(self, events=None):
@@ -518,7 +543,7 @@ class DAE(_KalmanBase):
         with no breaker operation in them or in the ``FAULT_MAX_FRAMES`` before, a fault cleared
         with no line opened: the frames since t_q (the frame before its first flagged one) are
         re-estimated as if told of a bolted fault on a line from t_q to a clearing time, the line,
-        the place and the time searched in stages (see
+        the place and the time searched in stages (:meth:`_search_stages`, see
         ``SEARCH_WAIT``): every line in service that is not a transformer, at its middle; the best
         lines along them; the best place's clearing time; its neighbours. It goes on from the
         hypothesis with the least sum of the innovations' chi-square (designer's R), where that sum
@@ -537,7 +562,21 @@ class DAE(_KalmanBase):
             # one's (infer_fault), not one cleared with no line opened
             return None
         frames = list(frames) + [np.asarray(z_t, dtype=float)]
-        lines = self._candidate_lines(events)
+        fits, best = self._search_stages(start, frames, events, t_q, self._told_after(events, t))
+        if best is None:
+            return None
+        fit, st, out, (line, loc, dur) = best
+        if fit > SEARCH_ACCEPT * self._replay(start, frames, events,
+                                              ((0.0, Topology()), *self._told_after(events, t)))[0]:
+            return None  # it does not explain the disturbance: no fault on a line is found
+        return self._go_on(st, state["events"], (line, loc, t_q, t_q + dur)), out
+
+    def _search_stages(self, start, frames, events, t_q, later):
+        """The search of :meth:`_search_fault` over the frames z ``frames`` from the state ``start``:
+        bolted faults from t_q, cleared with no line opened, then the topologies ``later``. Returns
+        ({(line, place, clearing time): chi-square sum, inf where it diverged}, the best as (fit,
+        state, output, key) or None); the first dict's first keys are the first stage's, in the
+        order of :meth:`_candidate_lines`."""
         fits, best = {}, [None]
 
         def score(line, loc, dur):
@@ -546,13 +585,13 @@ class DAE(_KalmanBase):
                 fit, st, out = self._replay(start, frames, events, (
                     (0.0, Topology()),
                     (t_q, Topology(fault=Fault(branch=line, location=key[1], z_pu=FAULT_Z))),
-                    (t_q + key[2], Topology()), *self._told_after(events, t)))
+                    (t_q + key[2], Topology()), *later))
                 fits[key] = fit
                 if np.isfinite(fit) and (best[0] is None or fit < best[0][0]):
                     best[0] = (fit, st, out, key)
             return fits[key]
 
-        for line in lines:
+        for line in self._candidate_lines(events):
             for dur in SEARCH_DURATIONS:
                 score(line, 0.5, dur)
         by_line = {}
@@ -562,19 +601,20 @@ class DAE(_KalmanBase):
             for loc in FAULT_LOCATIONS:
                 score(line, loc, by_line[line][1])
         if best[0] is None:
-            return None
+            return fits, None
         line, loc, _ = best[0][3]
         for dur in SEARCH_FINE_DURATIONS:
             score(line, loc, dur)
-        line, loc, dur = best[0][3]
-        for near in (loc - 0.05, loc + 0.05):
-            if 0.0 < near < 1.0:
-                score(line, near, dur)
-        fit, st, out, (line, loc, dur) = best[0]
-        if fit > SEARCH_ACCEPT * self._replay(start, frames, events,
-                                              ((0.0, Topology()), *self._told_after(events, t)))[0]:
-            return None  # it does not explain the disturbance: no fault on a line is found
-        return self._go_on(st, state["events"], (line, loc, t_q, t_q + dur)), out
+        step_loc, step_t = SEARCH_STEPS
+        for _ in range(SEARCH_ROUNDS):  # a compass search on (place, clearing time) from the best
+            line, loc, dur = best[0][3]
+            for near_loc, near_t in ((loc - step_loc, dur), (loc + step_loc, dur), (loc, dur - step_t),
+                                     (loc, dur + step_t)):
+                if 0.0 < near_loc < 1.0 and near_t > 0.0:
+                    score(line, near_loc, near_t)
+            if best[0][3] == (line, loc, dur):  # no neighbour better: nearer ones
+                step_loc, step_t = step_loc / 2, step_t / 2
+        return fits, best[0]
 
     @staticmethod
     def _fault_places(tried):
@@ -596,10 +636,16 @@ class DAE(_KalmanBase):
         keep = self._usable_channels(z)
         if not keep.size:
             return 0.0
+        r = self._pmu_residual(proc, y, v, z, keep, t)
+        return float(np.sum(r**2 / self.r_[keep] ** 2))
+
+    def _pmu_residual(self, proc, y, v, z, keep, t):
+        """z - h over the channels ``keep``, angles wrapped (deg): at the lag states of y and the bus
+        voltages v (n_bus,) complex."""
         r = z[keep] - self._pmu_h(proc, y, v, proc.segment_before(t))[keep]
         theta = ((keep % 3) == 1) & (keep < proc.m3)
         r[theta] = _wrap_deg(r[theta])
-        return float(np.sum(r**2 / self.r_[keep] ** 2))
+        return r
 
     # ---- the residuals and their Jacobian -------------------------------------------------------------
     def residuals(self, st, proc, s, z, keep, t):
@@ -608,10 +654,7 @@ class DAE(_KalmanBase):
         m = self.filter_model_
         n, nb = proc.n, m.n_bus
         y, v = s[:n], s[n:n + nb] + 1j * s[n + nb:]
-        h = self._pmu_h(proc, y, v, proc.segment_before(t))[keep]
-        r_pmu = z[keep] - h
-        theta = ((keep % 3) == 1) & (keep < proc.m3)
-        r_pmu[theta] = _wrap_deg(r_pmu[theta])
+        r_pmu = self._pmu_residual(proc, y, v, z, keep, t)
         g = self._balance(st, proc, y, v, t)
         return np.concatenate([r_pmu, -g.real, -g.imag]), g
 
@@ -855,6 +898,12 @@ class DAE(_KalmanBase):
             return False
         _, _, res, _, _, S = yield from self._linearised_innovation(st, proc, z, keep, t)
         return self._is_disturbed(st, cho_nis(res[keep], S)[0], keep.size)
+
+    def _is_disturbed(self, st, d2, m):
+        """The EKF's test (:meth:`EKF._is_disturbed`) with this estimator's own threshold,
+        ``dist_factor`` times the chi-square point where the EKF's is ``DIST_FACTOR`` times it: d2 is
+        scaled instead, so that the EKF's rules (handling, the longest run of flagged frames) stay one."""
+        return super()._is_disturbed(st, d2 * (DIST_FACTOR / self.dist_factor), m)
 
     def _q_disturbance(self):
         """The EKF's disturbed process noise (:meth:`EKF._q_disturbance`), and for every flux state at

@@ -120,7 +120,7 @@ def test_a_tripped_line_is_read_as_a_fault_on_it_and_the_frames_since_re_estimat
 def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(monkeypatch):
     """search_lines: the 16-17 fault cleared at 0.52 s with no line opened, two PMUs (16, 39), C37.118
     errors, nothing told. SEARCH_WAIT frames after the disturbance was first flagged it tries faults
-    on the lines and keeps the one that predicts the PMUs: 16-17, from 0.40 s, cleared 0.12 s later.
+    on the lines and keeps the one that predicts the PMUs: 16-17, from 0.40 s, cleared 0.11 to 0.13 s later.
     For time the search is cut here to the 7 lines at buses 16 and 17, two clearing times, then the
     best line only (26 hypotheses; on every line, about 130), and one fit serves every run (the
     switches are not used by the fit). After that frame it is much closer to the truth than without
@@ -132,9 +132,9 @@ def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(mon
 
     near = ["15-16", "16-17", "16-19", "16-21", "16-24", "17-18", "17-27"]
     monkeypatch.setattr(dae.DAE, "_candidate_lines", lambda self, events: near)
-    monkeypatch.setattr(dae, "SEARCH_DURATIONS", (0.06, 0.12))
+    monkeypatch.setattr(dae, "SEARCH_DURATIONS", (0.05, 0.11))
     monkeypatch.setattr(dae, "SEARCH_LINES", 1)
-    monkeypatch.setattr(dae, "SEARCH_FINE_DURATIONS", (0.1, 0.12, 0.14))
+    monkeypatch.setattr(dae, "SEARCH_FINE_DURATIONS", (0.09, 0.11, 0.13))
     untripped = Scenario(fault=FAULT.fault, t_fault=0.4, t_clear=0.52, trip=False)
     layout = (16, 39)
     Xt, Zt, problem = _stream(layout, PMUModel(error_model="c37.118"), 1.4, "c37.118")
@@ -156,7 +156,8 @@ def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(mon
     _, out_off = run("breakers", search=False)
     _, out_told = run("oracle")
     line, loc, t_q, t_clear = st["fault_found"]
-    assert line == "16-17" and abs(t_q - 0.4) < 1e-9 and abs(t_clear - 0.52) < 1e-9, st["fault_found"]
+    # cleared within the frame that ends at 0.52 s, or the one after: the same frames see it
+    assert line == "16-17" and abs(t_q - 0.4) < 1e-9 and abs(t_clear - 0.52) < 0.01 + 1e-9, st["fault_found"]
     k = round(t_q / 0.02) + 1 + dae.SEARCH_WAIT  # the frame of the search
     np.testing.assert_array_equal(out[:k], out_off[:k])
     after = slice(k + 1, None)
@@ -312,11 +313,27 @@ def test_contract():
     check_estimator(DAE())
 
 
+def test_the_disturbance_test_threshold_is_dist_factor_times_the_chi_square_point():
+    """dist_factor: a frame is flagged where its innovations' chi-square passes dist_factor times the
+    (1 - DIST_P) point of chi2(m), the EKF's rule with its own factor; the other rules stay the EKF's
+    (while handling, after the first frame, for at most DIST_MAX_FRAMES in a row)."""
+    from dsebench.estimators import dae, kalman
+
+    point = kalman._chi2_point(1.0 - kalman.DIST_P, 3)
+    st = {"handling": True, "k": 5, "disturbed": 0}
+    assert DAE(dist_factor=2.0)._is_disturbed(st, 3.0 * point, 3)
+    assert not DAE(dist_factor=4.0)._is_disturbed(st, 3.0 * point, 3)
+    assert DAE()._is_disturbed(st, 2.1 * point, 3) and not DAE()._is_disturbed(st, 1.9 * point, 3)
+    assert DAE().dist_factor == dae.DIST_TEST_FACTOR == 2.0
+    assert not DAE(dist_factor=2.0)._is_disturbed(dict(st, disturbed=kalman.DIST_MAX_FRAMES), 3.0 * point, 3)
+    assert not DAE(dist_factor=2.0)._is_disturbed(dict(st, handling=False), 3.0 * point, 3)
+
+
 @pytest.mark.parametrize("param, value", [("q_g", 0.0), ("q_g", -1.0), ("huber_c", 0.0), ("iterations", 0),
                                           ("iterations", 1.5), ("v_prior", 0.0), ("hold_voltages", "yes"),
                                           ("current_error", -0.01), ("adapt_g", "yes"), ("adapt_r", 1),
                                           ("g_memory", 0.5), ("infer_fault", "yes"),
-                                          ("search_lines", 1)])
+                                          ("search_lines", 1), ("dist_factor", 0.0), ("dist_factor", -2.0)])
 def test_bad_hyperparameters_are_named(param, value):
     with pytest.raises(InvalidParameter, match=f"DAE: {param} must be"):
         DAE(**{param: value}).fit(check_data().problem)

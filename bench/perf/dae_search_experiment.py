@@ -1,6 +1,6 @@
 """An experiment behind ``search_lines`` (the DAE estimator's search for a fault cleared with no line
 opened): on the validation split of the 5 % world, told only the breakers, C37.118 PMUs, for each
-fault cleared with no line opened among the first N scenarios, the search's stages run by hand
+fault cleared with no line opened among the first N scenarios, the estimator's search run
 ``--wait`` frames after the disturbance was first flagged, beside the fault itself (its true line,
 place and clearing time) and no fault, all from the same state and over the same frames:
 
@@ -12,9 +12,10 @@ l2,rel [%] over the frames after the search's frame of the stream without the se
 going on from the hypothesis found, and going on from the truth. The estimator's acceptance rule
 (``SEARCH_ACCEPT``) was set from its output at 1 and 3 PMUs; its effect was then measured by
 ``bench/perf/dae_validation.py --vary search_lines=false,true``
-(``bench/perf/results/dae_search_lines_validation.log``). It calls the DAE's own replay
-(``DAE._replay``), as an experiment on it may.
-"""
+(``bench/perf/results/dae_search_lines_validation.log``). It calls the DAE's own search
+(``DAE._search_stages``) and replay (``DAE._replay``), as an experiment on it may, so it runs
+the stages the estimator runs. ``--ids`` picks scenarios among the first N; each line also
+gives the true fault's start and the search's t_q."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ from dsebench.estimators import dae as daem
 from dsebench.estimators.base import Problem
 from dsebench.estimators.dae import DAE
 from dsebench.estimators.events import EventInfo
-from dsebench.grid_models.dynamics import Fault, GridModel, Topology
+from dsebench.grid_models.dynamics import GridModel, Topology
 from dsebench.grid_models.io import load_case
 from dsebench.grid_models.pmu import PMUModel, channel_names
 from dsebench.grid_models.worlds import build_world
@@ -41,6 +42,7 @@ def main(argv=None) -> None:
     ap.add_argument("--layout", default="A8")
     ap.add_argument("--scenarios", type=int, default=20, help="the first N validation scenarios")
     ap.add_argument("--wait", type=int, default=daem.SEARCH_WAIT, help="frames after the first flagged one")
+    ap.add_argument("--ids", default="", help="only these scenario ids among them (comma-separated)")
     args = ap.parse_args(argv)
     ds = runner.dataset_for({"preset": "paper"})
     case = load_case(ds.manifest["spec"]["case"])
@@ -59,7 +61,7 @@ def main(argv=None) -> None:
     dt = problem.dt
     for j, i in enumerate(ids):
         s = scen[i]
-        if s.trip:
+        if s.trip or (args.ids and str(i) not in args.ids.split(",")):
             continue
         events = EventInfo.from_scenario(s, "breakers", dt=dt)
         st, outs, hit = est.init_state(events), [], None
@@ -81,41 +83,19 @@ def main(argv=None) -> None:
         def replay(segments):
             return est._replay(start, frames, events, segments)
 
-        def fault_segments(line, loc, dur):
-            return ((0.0, Topology()), (t_q, Topology(fault=Fault(branch=line, location=loc, z_pu=daem.FAULT_Z))),
-                    (t_q + dur, Topology()))
-
-        fits = {}
-
-        def score(line, loc, dur):
-            key = (line, round(float(loc), 4), round(float(dur), 4))
-            if key not in fits:
-                fits[key] = replay(fault_segments(*key))[0]
-            return fits[key]
-
-        lines = [nm for nm, b in zip(grid.branch_names, grid.case.branches)
-                 if not b.transformer and b.in_service and nm not in s.outages]
-        for line in lines:  # the estimator's stages (DAE._search_fault)
-            for dur in daem.SEARCH_DURATIONS:
-                score(line, 0.5, dur)
+        fits, found = est._search_stages(start, frames, events, t_q, ())  # the estimator's own stages
+        if found is None:
+            print(f"scen {i} {s.fault.branch}: every hypothesis diverged", flush=True)
+            continue
+        b = found[3]
         per_line = {}
-        for (line, _, dur), f in fits.items():
-            per_line[line] = min(per_line.get(line, (np.inf, dur)), (f, dur))
-        order = sorted(per_line, key=lambda ln: per_line[ln][0])
-        for line in order[:daem.SEARCH_LINES]:
-            for loc in daem.FAULT_LOCATIONS:
-                score(line, loc, per_line[line][1])
-        b = min(fits, key=fits.get)
-        for dur in daem.SEARCH_FINE_DURATIONS:
-            score(b[0], b[1], dur)
-        b = min(fits, key=fits.get)
-        for loc in (b[1] - 0.05, b[1] + 0.05):
-            if 0 < loc < 1:
-                score(b[0], loc, b[2])
-        b = min(fits, key=fits.get)
+        for (line, loc, dur), f in fits.items():
+            if loc == 0.5 and dur in daem.SEARCH_DURATIONS:  # the first stage's
+                per_line[line] = min(per_line.get(line, np.inf), f)
+        order = sorted(per_line, key=per_line.get)
         f_true, st_true, _ = replay(((0.0, Topology()), (s.t_fault, Topology(fault=s.fault)), (s.t_clear, Topology())))
         f_none = replay(((0.0, Topology()),))[0]
-        st_found = replay(fault_segments(*b))[1]
+        st_found = found[1]
         post = slice(k + 1, None)
 
         def going_on(state):
@@ -128,7 +108,8 @@ def main(argv=None) -> None:
             return summary(X[j:j + 1, post], np.array(rest)[None], names, kinds)["l2rel"]
 
         e_base = summary(X[j:j + 1, post], base[None, post], names, kinds)["l2rel"]
-        print(f"scen {i} {s.fault.branch}@{s.fault.location:.2f} cleared after {s.t_clear - s.t_fault:.3f} s: "
+        print(f"scen {i} {s.fault.branch}@{s.fault.location:.2f} from {s.t_fault:.3f} s (t_q {t_q:.2f}) "
+              f"cleared after {s.t_clear - s.t_fault:.3f} s: "
               f"chi2 truth {f_true:.0f}, no fault {f_none:.0f}, found {b} {fits[b]:.0f} "
               f"({fits[b] / f_none:.3g} of no fault); true line's rank after stage 1 "
               f"{order.index(s.fault.branch) + 1}/{len(order)}; {len(fits)} hypotheses, {time.time() - t0:.0f} s; "
