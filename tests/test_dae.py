@@ -122,8 +122,8 @@ def test_a_fault_cleared_with_no_line_opened_is_found_by_searching_the_lines(mon
     errors, nothing told. SEARCH_WAIT frames after the disturbance was first flagged it tries faults
     on the lines and keeps the one that predicts the PMUs: 16-17, from 0.40 s, cleared 0.11 to 0.13 s later.
     For time the search is cut here to the 7 lines at buses 16 and 17, two clearing times, then the
-    best line only (26 hypotheses; on every line, about 130), and one fit serves every run (the
-    switches are not used by the fit). After that frame it is much closer to the truth than without
+    best line only and the compass search (a few tens of hypotheses; on every line, about 170), and
+    one fit serves every run (the switches are not used by the fit). After that frame it is much closer to the truth than without
     the search, and within twice the error of the estimator told the fault; the frames before it
     keep what they streamed. With the search's acceptance share below any hypothesis's, nothing is
     kept and the stream is the one without the search; a line opened since the disturbance began

@@ -105,7 +105,7 @@ def test_run_streams_in_lockstep_equals_the_step_loop(streams, cls):
     # diverges in lockstep as in its loop: test_kalman.py's divergence test runs two streams in lockstep)
     events = [EventInfo.from_scenario(sc, lv) for sc, lv in zip(SCENARIOS, ("breakers", "oracle", "breakers", "oracle"))]
     # the DAE's line search (search_lines) off, for time (the stream that no state explains would run
-    # its 130 hypotheses, in the loop and in lockstep): its hypotheses are served by their own
+    # its 170 or so hypotheses, in the loop and in lockstep): its hypotheses are served by their own
     # process, outside the batch, as the tripped search's are, which these streams do run
     est = (cls(search_lines=False) if cls is DAE else cls()).fit(problem, d.train)
     run = est.run_streams(Z, events)
